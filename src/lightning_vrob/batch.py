@@ -1,0 +1,167 @@
+"""The batch contract shared by datasets, callbacks, the module and evaluation.
+
+A batch is a plain ``dict``::
+
+    batch["views"]       dict[str, Tensor]  {"third": (B,3,H,W), "wrist": (B,3,H,W)} float in [0, 1]
+    batch["instruction"] list[str]          length B
+    batch["actions"]     Tensor (B, T, A)   normalised action chunk (T = 8 by default)
+    batch["proprio"]     Tensor (B, P)      optional
+
+Images stay raw ``[0, 1]`` pixels until inside the module, so an attack's epsilon is in pixel units.
+:func:`validate_batch` checks all of it and raises errors that name the key, what was expected and what
+was received.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, NotRequired, TypedDict
+
+import torch
+from torch import Tensor
+
+VIEW_NAMES: tuple[str, str] = ("third", "wrist")
+"""The two camera streams, in a fixed order: third-person (agentview) first, wrist second."""
+
+
+class VLABatch(TypedDict):
+    """Typed view of the batch dict (documentation and static checking only)."""
+
+    views: dict[str, Tensor]
+    instruction: list[str]
+    actions: Tensor
+    proprio: NotRequired[Tensor]
+
+
+class BatchContractError(ValueError):
+    """A batch does not follow the contract; the message names the key, expected and received value."""
+
+
+def _shape(t: Any) -> str:
+    return str(tuple(t.shape)) if isinstance(t, Tensor) else type(t).__name__
+
+
+def validate_views(views: Any, *, key: str = "views", batch_size: int | None = None) -> int:
+    """Validate a views dict and return its batch size.
+
+    Args:
+        views: mapping with exactly the keys in :data:`VIEW_NAMES`, each a float tensor (B, 3, H, W) in [0, 1].
+        key: name used in error messages.
+        batch_size: expected B, or None to infer it from the first view.
+
+    Raises:
+        BatchContractError: a view is missing, has the wrong rank/channels/dtype, values outside [0, 1] or
+            a batch size that differs from the other view.
+    """
+    if not isinstance(views, Mapping):
+        raise BatchContractError(f"{key}: expected dict[str, Tensor] with keys {VIEW_NAMES}, got {type(views).__name__}")
+    missing = [v for v in VIEW_NAMES if v not in views]
+    if missing:
+        raise BatchContractError(
+            f"{key}: missing view(s) {missing}; expected keys {list(VIEW_NAMES)}, got {sorted(views)}"
+        )
+    extra = sorted(set(views) - set(VIEW_NAMES))
+    if extra:
+        raise BatchContractError(f"{key}: unexpected view(s) {extra}; expected keys {list(VIEW_NAMES)}")
+    for name in VIEW_NAMES:
+        x = views[name]
+        k = f"{key}[{name!r}]"
+        if not isinstance(x, Tensor):
+            raise BatchContractError(f"{k}: expected a Tensor (B,3,H,W), got {type(x).__name__}")
+        if x.ndim != 4 or x.shape[1] != 3:
+            raise BatchContractError(f"{k}: expected shape (B,3,H,W), got {_shape(x)}")
+        if not x.is_floating_point():
+            raise BatchContractError(
+                f"{k}: expected a float tensor in [0,1], got dtype {x.dtype} (convert uint8 with x.float() / 255)"
+            )
+        if batch_size is None:
+            batch_size = int(x.shape[0])
+        elif x.shape[0] != batch_size:
+            raise BatchContractError(f"{k}: expected batch size {batch_size}, got {x.shape[0]} (shape {_shape(x)})")
+        if x.numel():
+            if not torch.isfinite(x).all():
+                raise BatchContractError(f"{k}: contains NaN or inf")
+            lo, hi = float(x.min()), float(x.max())
+            if lo < 0.0 or hi > 1.0:
+                raise BatchContractError(f"{k}: expected values in [0,1], got range [{lo:.4g}, {hi:.4g}]")
+    assert batch_size is not None
+    return batch_size
+
+
+def validate_batch(
+    batch: Any,
+    *,
+    chunk_len: int | None = None,
+    action_dim: int | None = None,
+    proprio_dim: int | None = None,
+    require_actions: bool = True,
+) -> int:
+    """Validate a batch dict against the contract and return its batch size B.
+
+    Args:
+        batch: the batch dict.
+        chunk_len: expected T of ``actions`` (None: any).
+        action_dim: expected A of ``actions`` (None: any).
+        proprio_dim: expected P of ``proprio``; when given, ``proprio`` is required.
+        require_actions: False for inference batches without targets.
+
+    Raises:
+        BatchContractError: with the key, the expected and the received shape/dtype/range.
+
+    Example:
+        >>> import torch
+        >>> b = {"views": {"third": torch.rand(2, 3, 8, 8), "wrist": torch.rand(2, 3, 8, 8)},
+        ...      "instruction": ["pick", "place"], "actions": torch.zeros(2, 8, 7)}
+        >>> validate_batch(b, chunk_len=8)
+        2
+    """
+    if not isinstance(batch, Mapping):
+        raise BatchContractError(f"batch: expected a dict with keys views/instruction/actions, got {type(batch).__name__}")
+    if "views" not in batch:
+        raise BatchContractError(f"batch: missing key 'views'; got keys {sorted(batch)}")
+    b = validate_views(batch["views"])
+    if "instruction" not in batch:
+        raise BatchContractError(f"batch: missing key 'instruction'; got keys {sorted(batch)}")
+    instr = batch["instruction"]
+    if isinstance(instr, str) or not isinstance(instr, (list, tuple)):
+        raise BatchContractError(f"instruction: expected list[str] of length {b}, got {type(instr).__name__}")
+    if len(instr) != b:
+        raise BatchContractError(f"instruction: expected {b} strings (one per sample), got {len(instr)}")
+    bad = [i for i, s in enumerate(instr) if not isinstance(s, str)]
+    if bad:
+        raise BatchContractError(f"instruction: expected str entries, entry {bad[0]} is {type(instr[bad[0]]).__name__}")
+    if require_actions or "actions" in batch:
+        if "actions" not in batch:
+            raise BatchContractError(f"batch: missing key 'actions'; got keys {sorted(batch)}")
+        a = batch["actions"]
+        if not isinstance(a, Tensor) or a.ndim != 3:
+            raise BatchContractError(f"actions: expected a Tensor (B,T,A) = ({b},T,A), got {_shape(a)}")
+        if a.shape[0] != b:
+            raise BatchContractError(f"actions: expected batch size {b}, got shape {_shape(a)}")
+        if not a.is_floating_point():
+            raise BatchContractError(f"actions: expected a float tensor, got dtype {a.dtype}")
+        if chunk_len is not None and a.shape[1] != chunk_len:
+            raise BatchContractError(f"actions: expected chunk length T={chunk_len}, got shape {_shape(a)}")
+        if action_dim is not None and a.shape[2] != action_dim:
+            raise BatchContractError(f"actions: expected action dim A={action_dim}, got shape {_shape(a)}")
+        if not torch.isfinite(a).all():
+            n = int((~torch.isfinite(a)).sum())
+            raise BatchContractError(f"actions: contains {n} NaN/inf value(s)")
+    if proprio_dim is not None and "proprio" not in batch:
+        raise BatchContractError(f"batch: missing key 'proprio' (the module expects proprio dim {proprio_dim})")
+    if "proprio" in batch and batch["proprio"] is not None:
+        p = batch["proprio"]
+        if not isinstance(p, Tensor) or p.ndim != 2 or p.shape[0] != b:
+            raise BatchContractError(f"proprio: expected a Tensor (B,P) = ({b},P), got {_shape(p)}")
+        if proprio_dim is not None and p.shape[1] != proprio_dim:
+            raise BatchContractError(f"proprio: expected dim P={proprio_dim}, got shape {_shape(p)}")
+        if not p.is_floating_point() or not torch.isfinite(p).all():
+            raise BatchContractError(f"proprio: expected finite float values, got dtype {p.dtype}")
+    return b
+
+
+def replace_views(batch: Mapping[str, Any], views: Mapping[str, Tensor]) -> dict[str, Any]:
+    """Shallow copy of ``batch`` with ``views`` replaced (other fields shared, not copied)."""
+    out = dict(batch)
+    out["views"] = dict(views)
+    return out

@@ -1,0 +1,111 @@
+import lightning as L
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from lightning_vrob.batch import BatchContractError
+from lightning_vrob.module import MultiViewVLAModule, cosine_with_warmup
+from tests.conftest import make_batch
+
+
+def _cnn(**kw) -> MultiViewVLAModule:
+    torch.manual_seed(0)
+    args = dict(backbone="cnn", image_size=32, hidden_size=32, head_mlp_dim=64, warmup_steps=2,
+                lr_backbone=3e-3, lr_head=3e-3)
+    args.update(kw)
+    return MultiViewVLAModule(**args)
+
+
+class _FixedBatches(torch.utils.data.Dataset):
+    def __init__(self, batch, n):
+        self.batch, self.n = batch, n
+
+    def __len__(self):
+        return self.n
+
+    def __getitem__(self, i):
+        return self.batch
+
+
+def _loader(batch, n):
+    return DataLoader(_FixedBatches(batch, n), batch_size=None)
+
+
+def test_loss_gradient_reaches_both_views():
+    m = _cnn()
+    b = make_batch()
+    for v in b["views"].values():
+        v.requires_grad_(True)
+    m.action_loss(b).backward()
+    assert b["views"]["third"].grad.abs().sum() > 0
+    assert b["views"]["wrist"].grad.abs().sum() > 0
+
+
+def test_per_sample_loss_mean_equals_scalar():
+    m = _cnn().eval()
+    b = make_batch()
+    assert torch.allclose(m.action_loss(b, reduction="none").mean(), m.action_loss(b), atol=1e-6)
+    with pytest.raises(ValueError, match="reduction: expected 'mean' or 'none', got 'sum'"):
+        m.action_loss(b, reduction="sum")
+
+
+@pytest.mark.parametrize("head", ["oft", "flow"])
+def test_overfits_fixed_batch_in_20_steps(tmp_path, head):
+    m = _cnn(head=head)
+    b = make_batch(b=8)
+    first = float(m.action_loss(b))
+    trainer = L.Trainer(max_steps=20, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, default_root_dir=tmp_path, enable_model_summary=False)
+    trainer.fit(m, _loader(b, 20))
+    with torch.no_grad():
+        last = float(m.action_loss(b))
+    assert last < 0.7 * first, (first, last)
+
+
+def test_training_step_validates_batch(tmp_path):
+    m = _cnn()
+    b = make_batch()
+    b["views"]["third"] = (b["views"]["third"] * 255).to(torch.uint8)
+    trainer = L.Trainer(max_steps=1, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, default_root_dir=tmp_path, enable_model_summary=False)
+    with pytest.raises(BatchContractError, match="uint8"):
+        trainer.fit(m, _loader(b, 1))
+
+
+def test_constructor_validation():
+    with pytest.raises(ValueError, match="head: expected 'oft' or 'flow', got 'mlp'"):
+        MultiViewVLAModule(backbone="cnn", head="mlp")
+    with pytest.raises(ValueError, match="chunk_len: expected a positive int, got 0"):
+        MultiViewVLAModule(backbone="cnn", chunk_len=0)
+    with pytest.raises(ValueError, match="warmup_steps"):
+        MultiViewVLAModule(backbone="cnn", warmup_steps=-1)
+
+
+def test_predict_action_chunk_shape_and_proprio_check():
+    m = _cnn()
+    b = make_batch(b=3)
+    out = m.predict_action_chunk(b["views"], b["instruction"], b["proprio"])
+    assert out.shape == (3, 8, 7) and out.dtype == torch.float32
+    assert m.training  # mode restored
+    with pytest.raises(ValueError, match="proprio: this policy was trained with proprio of dim 8"):
+        m.predict_action_chunk(b["views"], b["instruction"])
+    with pytest.raises(ValueError, match="instruction: expected 3 strings, got 2"):
+        m.predict_action_chunk(b["views"], b["instruction"][:2], b["proprio"])
+
+
+def test_optimizer_groups_use_paper_learning_rates(tmp_path):
+    m = _cnn(lr_backbone=1e-4, lr_head=2e-5, warmup_steps=300)
+    trainer = L.Trainer(max_steps=1000, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, default_root_dir=tmp_path)
+    m.trainer = trainer
+    cfg = m.configure_optimizers()
+    lrs = {g["name"]: g["initial_lr"] for g in cfg["optimizer"].param_groups}
+    assert lrs == {"backbone": 1e-4, "head": 2e-5}
+
+
+def test_cosine_with_warmup_shape():
+    assert cosine_with_warmup(0, 300, 1000) == pytest.approx(1 / 300)
+    assert cosine_with_warmup(299, 300, 1000) == pytest.approx(1.0)
+    assert cosine_with_warmup(300, 300, 1000) == pytest.approx(1.0)
+    assert cosine_with_warmup(650, 300, 1000) == pytest.approx(0.5)
+    assert cosine_with_warmup(1000, 300, 1000) == pytest.approx(0.0, abs=1e-12)
