@@ -18,6 +18,4 @@ def require(module: str, extra: str, purpose: str = "") -> ModuleType:
         return importlib.import_module(module)
     except ModuleNotFoundError as err:
         what = f" (needed for {purpose})" if purpose else ""
-        raise ModuleNotFoundError(
-            f"{module!r} is not installed{what}: pip install 'lightning_vrob[{extra}]'"
-        ) from err
+        raise ModuleNotFoundError(f"{module!r} is not installed{what}: pip install 'lightning_vrob[{extra}]'") from err

@@ -54,7 +54,9 @@ def validate_views(views: Any, *, key: str = "views", batch_size: int | None = N
             a batch size that differs from the other view.
     """
     if not isinstance(views, Mapping):
-        raise BatchContractError(f"{key}: expected dict[str, Tensor] with keys {VIEW_NAMES}, got {type(views).__name__}")
+        raise BatchContractError(
+            f"{key}: expected dict[str, Tensor] with keys {VIEW_NAMES}, got {type(views).__name__}"
+        )
     missing = [v for v in VIEW_NAMES if v not in views]
     if missing:
         raise BatchContractError(
@@ -116,7 +118,9 @@ def validate_batch(
         2
     """
     if not isinstance(batch, Mapping):
-        raise BatchContractError(f"batch: expected a dict with keys views/instruction/actions, got {type(batch).__name__}")
+        raise BatchContractError(
+            f"batch: expected a dict with keys views/instruction/actions, got {type(batch).__name__}"
+        )
     if "views" not in batch:
         raise BatchContractError(f"batch: missing key 'views'; got keys {sorted(batch)}")
     b = validate_views(batch["views"])

@@ -77,8 +77,15 @@ class SmallCNNBackbone(nn.Module):
         vocab_buckets: int = 4096,
     ) -> None:
         super().__init__()
-        for name, val in (("hidden_size", hidden_size), ("num_queries", num_queries), ("image_size", image_size),
-                          ("grid", grid), ("depth", depth), ("heads", heads), ("vocab_buckets", vocab_buckets)):
+        for name, val in (
+            ("hidden_size", hidden_size),
+            ("num_queries", num_queries),
+            ("image_size", image_size),
+            ("grid", grid),
+            ("depth", depth),
+            ("heads", heads),
+            ("vocab_buckets", vocab_buckets),
+        ):
             if not isinstance(val, int) or val < 1:
                 raise ValueError(f"{name}: expected a positive int, got {val!r}")
         if hidden_size % heads or hidden_size % 4:
@@ -90,8 +97,9 @@ class SmallCNNBackbone(nn.Module):
         self.pos_embed = nn.Parameter(torch.randn(1, grid * grid, hidden_size) * 0.02)
         self.text = nn.EmbeddingBag(vocab_buckets, hidden_size, mode="mean")
         self.queries = nn.Parameter(torch.randn(1, num_queries, hidden_size) * 0.02)
-        layer = nn.TransformerEncoderLayer(hidden_size, heads, 2 * hidden_size, dropout=0.0, batch_first=True,
-                                           norm_first=True, activation="gelu")
+        layer = nn.TransformerEncoderLayer(
+            hidden_size, heads, 2 * hidden_size, dropout=0.0, batch_first=True, norm_first=True, activation="gelu"
+        )
         self.fusion = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(hidden_size)
         self.register_buffer("_mean", torch.tensor(self.MEAN).view(1, 3, 1, 1), persistent=False)
@@ -100,8 +108,9 @@ class SmallCNNBackbone(nn.Module):
     def preprocess(self, x: Tensor) -> Tensor:
         """Resize (bilinear, antialiased) and normalise a raw [0,1] batch (B,3,H,W)."""
         if x.shape[-2:] != (self.image_size, self.image_size):
-            x = F.interpolate(x, size=(self.image_size, self.image_size), mode="bilinear", antialias=True,
-                              align_corners=False)
+            x = F.interpolate(
+                x, size=(self.image_size, self.image_size), mode="bilinear", antialias=True, align_corners=False
+            )
         return (x - self._mean.to(x.dtype)) / self._std.to(x.dtype)
 
     def embed_text(self, instruction: list[str], device: torch.device) -> Tensor:

@@ -1,0 +1,667 @@
+r"""
+Closed-loop evaluation
+======================
+
+:class:`ClosedLoopEvalCallback` rolls the policy out in simulation during validation, on a fixed episode
+plan (suites x tasks x init states x conditions), and logs success rates, the collapse index and the
+reliance regime through ``pl_module.log`` (so ``ModelCheckpoint`` and ``EarlyStopping`` can monitor them).
+
+Conditions are the public names of :mod:`lightning_vrob.metrics`: ``clean``, the seven env shifts
+(``camera robot language light background noise layout``) and the view interventions
+(``blackout_third``, ``blackout_wrist``, ``blur_third_<s>``, ``blur_wrist_<s>``) that the rollout runner
+applies to the policy's observation only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import json
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
+from typing_extensions import override
+
+from lightning_vrob.callbacks._schedule import mix_seed
+from lightning_vrob.metrics import (
+    DEFAULT_SUFFICIENT_RATIO,
+    REGIME_CODES,
+    SHIFT_AXES,
+    collapse_index,
+    episode_crashed,
+    episode_record,
+    episode_success,
+    parse_condition,
+    regime,
+    rollout_metric_name,
+)
+
+LIBERO_SUITES: tuple[str, ...] = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+"""The four LIBERO suites the paper trains and evaluates on."""
+
+DEFAULT_CONDITIONS: tuple[str, ...] = ("clean", "blackout_third", "blackout_wrist")
+"""Default plan conditions: enough for the collapse index and the regime."""
+
+Runner = Callable[..., Sequence[Any]]
+
+
+@dataclasses.dataclass(frozen=True)
+class _PlanSpec:
+    """Stand-in for ``lightning_vrob.sim.rollout.EpisodeSpec`` when the simulator package is not importable."""
+
+    suite: str
+    task_id: int
+    init_state: int
+    condition: str = "clean"
+    seed: int = 0
+    severity: int | None = None
+
+
+def _spec_type() -> Callable[..., Any]:
+    try:
+        from lightning_vrob.sim.rollout import EpisodeSpec
+    except ImportError:
+        return _PlanSpec
+    return EpisodeSpec
+
+
+def build_episode_plan(
+    suites: Sequence[str] = LIBERO_SUITES,
+    task_ids: Sequence[int] | Mapping[str, Sequence[int]] = tuple(range(10)),
+    init_states: int | Sequence[int] = 1,
+    conditions: Sequence[str] = DEFAULT_CONDITIONS,
+    *,
+    seed: int = 0,
+    severity: int | None = None,
+) -> list[Any]:
+    """The episode plan: one ``EpisodeSpec`` per condition x suite x task x init state (in that nesting).
+
+    Every episode of a ``(suite, task, init state)`` gets the same seed under every condition, so the
+    conditions are paired; seeds differ across episodes and depend only on ``seed`` and the episode.
+
+    Args:
+        suites: suite names.
+        task_ids: task ids for every suite, or a mapping ``suite -> task ids``.
+        init_states: the first ``n`` init states (an int) or explicit init-state indices.
+        conditions: public condition names (validated).
+        seed: base seed.
+        severity: shift severity passed to every spec (None: the runner's default).
+
+    Raises:
+        ValueError: an empty or malformed argument (the message names it and its value).
+
+    Example:
+        >>> plan = build_episode_plan(["libero_object"], [0, 1], 2, ["clean", "blackout_wrist"])
+        >>> len(plan), plan[0].condition, plan[-1].condition, plan[0].seed == plan[4].seed
+        (8, 'clean', 'blackout_wrist', True)
+    """
+    if isinstance(suites, str) or not suites or not all(isinstance(s, str) and s for s in suites):
+        raise ValueError(f"suites: expected a non-empty sequence of suite names, got {suites!r}")
+    if isinstance(conditions, str) or not conditions:
+        raise ValueError(f"conditions: expected a non-empty sequence of condition names, got {conditions!r}")
+    for c in conditions:
+        parse_condition(c)
+    if len(set(conditions)) != len(conditions):
+        raise ValueError(f"conditions: duplicate names in {list(conditions)}")
+    tasks = dict(task_ids) if isinstance(task_ids, Mapping) else {s: task_ids for s in suites}
+    missing = [s for s in suites if s not in tasks]
+    if missing:
+        raise ValueError(f"task_ids: no task ids for suite(s) {missing}; got keys {sorted(tasks)}")
+    for s in suites:
+        ids = tasks[s]
+        if isinstance(ids, (str, bytes)) or not ids or not all(_is_nonneg_int(t) for t in ids):
+            raise ValueError(f"task_ids: expected a non-empty sequence of ints >= 0 for suite {s!r}, got {ids!r}")
+    if _is_nonneg_int(init_states):
+        if init_states < 1:
+            raise ValueError(f"init_states: expected an int >= 1 or a sequence of ints >= 0, got {init_states!r}")
+        inits = list(range(int(init_states)))
+    elif isinstance(init_states, Sequence) and init_states and all(_is_nonneg_int(i) for i in init_states):
+        inits = [int(i) for i in init_states]
+    else:
+        raise ValueError(f"init_states: expected an int >= 1 or a sequence of ints >= 0, got {init_states!r}")
+    if severity is not None and (not _is_nonneg_int(severity) or severity < 1):
+        raise ValueError(f"severity: expected None or an int >= 1, got {severity!r}")
+    spec = _spec_type()
+    plan = []
+    for cond in conditions:
+        for si, suite in enumerate(suites):
+            for task in tasks[suite]:
+                for init in inits:
+                    ep_seed = mix_seed(seed, si, int(task), init) % (2**31)
+                    plan.append(
+                        spec(
+                            suite=suite,
+                            task_id=int(task),
+                            init_state=init,
+                            condition=cond,
+                            seed=ep_seed,
+                            severity=severity,
+                        )
+                    )
+    return plan
+
+
+def _is_nonneg_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool) and x >= 0
+
+
+def _spec_field(spec: Any, name: str, default: Any = None) -> Any:
+    return spec.get(name, default) if isinstance(spec, Mapping) else getattr(spec, name, default)
+
+
+def _spec_record(spec: Any) -> dict[str, Any]:
+    return episode_record(spec)
+
+
+def _accepts(fn: Callable[..., Any]) -> tuple[set[str], bool]:
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return set(), True
+    var_kw = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    return set(params), var_kw
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, (str, int, float, bool)) or x is None:
+        return x
+    if isinstance(x, torch.Tensor) and x.numel() == 1:
+        return x.item()
+    if hasattr(x, "item") and callable(x.item):
+        try:
+            return x.item()
+        except (TypeError, ValueError):
+            pass
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return _jsonable(dataclasses.asdict(x))
+    return repr(x)
+
+
+class ClosedLoopEvalCallback(Callback):
+    r"""Roll the policy out on an episode plan during validation and log success, collapse index and regime.
+
+    At the end of a selected validation epoch (never during sanity checking) every rank runs its shard of
+    the plan (``plan[global_rank::world_size]``) through ``runner`` with the LightningModule as the policy
+    (it must implement ``predict_action_chunk(views, instruction, proprio=None)``). Per-``(condition, suite)``
+    counts of successes, episodes and crashes are summed over ranks with one
+    ``trainer.strategy.reduce(..., reduce_op="sum")`` (exact: they are counts; a mean of per-rank rates
+    would weigh unequal shards wrongly), then logged on every rank (identical values):
+
+    - ``val/rollout/<condition>/success``: pooled over suites (successes / episodes), and
+      ``val/rollout/<condition>/<suite>/success`` per suite (``log_per_suite``);
+    - ``val/rollout/shift_total/success``: pooled over every rollout of the env-shift conditions in the plan
+      (the paper's LIBERO-Plus "Total", not an average of the axes), when the plan has any;
+    - ``val/view/collapse_index`` and ``val/view/regime`` (numeric code: 0 both_needed, 1 wrist_dominant,
+      2 third_dominant, 3 either_sufficient; the name is printed and saved) when the plan has ``clean``,
+      ``blackout_third`` and ``blackout_wrist``;
+    - ``val/rollout/crashed``: number of crashed episodes (each counts as a failure and is reported).
+
+    An episode that crashes (its result has an ``error``) or a runner that raises counts as failure for the
+    affected episodes, is reported with a warning, and never aborts training.
+
+    Files, on global rank zero, under ``dirpath`` (default ``<trainer.log_dir>/closed_loop``), one folder
+    ``epoch=E-step=S`` per evaluation: ``episodes.jsonl`` (one record per episode; single-process runs let the
+    runner write it as it goes, DDP runs gather the shards to rank zero and write them merged),
+    ``summary.json`` (rates, counts, collapse index, regime name), ``reliance_map.png``, MP4 videos of the
+    first ``video_episodes`` episodes per condition (rank zero's shard; written by the runner, side-by-side
+    views) under ``videos/``, also sent to ``WandbLogger.log_video`` (or any logger with a ``log_video``
+    method); and ``curves.png`` (success per condition against the step, over all evaluations so far).
+
+    Args:
+        suites: suites of the plan.
+        task_ids: task ids (all suites) or ``suite -> task ids``.
+        init_states: the first ``n`` init states per task, or explicit indices (paper: 50 per task).
+        conditions: condition names (see the module docstring).
+        specs: an explicit plan (``EpisodeSpec`` objects) instead of the product above.
+        every_n_epochs: evaluate at validations of epochs with ``(epoch + 1) % every_n_epochs == 0`` (once per
+            epoch). Give ``None`` to use ``every_n_steps`` alone.
+        every_n_steps: evaluate at the first validation after each multiple of ``every_n_steps`` optimiser
+            steps (combine with ``Trainer(val_check_interval=...)``). Exclusive with ``every_n_epochs``.
+        runner: ``runner(policy, specs, **kwargs) -> list[EpisodeResult]``; None:
+            :func:`lightning_vrob.sim.rollout.run_episodes`. Keyword arguments it does not accept are not passed.
+        runner_kwargs: extra keyword arguments for the runner (e.g. env settings).
+        num_workers: parallel env workers per rank (passed to the runner).
+        video_episodes: MP4 videos of the first ``K`` episodes per condition (0: none).
+        seed: base seed of the plan's episode seeds.
+        severity: shift severity for every spec (None: the runner's default).
+        sufficient_ratio: threshold of :func:`lightning_vrob.metrics.regime`.
+        dirpath: output folder (None: ``<trainer.log_dir>/closed_loop``).
+        log_per_suite: also log per-suite success rates.
+        progress_bar: show a progress bar over the episodes (rank zero).
+        plots: write the PNG reliance map and curves.
+
+    Raises:
+        ValueError: an argument is out of range or malformed (the message names it and its value).
+        AttributeError: at ``setup``, the LightningModule has no ``predict_action_chunk``.
+
+    Example:
+        >>> import lightning as L, torch
+        >>> def runner(policy, specs, **kw):  # a fake simulator: succeeds unless the wrist view is blacked out
+        ...     return [{"suite": s.suite, "condition": s.condition, "success": s.condition != "blackout_wrist"}
+        ...             for s in specs]
+        >>> cb = ClosedLoopEvalCallback(["libero_object"], [0, 1], 2, runner=runner, plots=False,
+        ...                             progress_bar=False)
+        >>> class Policy(L.LightningModule):
+        ...     def __init__(self):
+        ...         super().__init__(); self.w = torch.nn.Parameter(torch.zeros(1))
+        ...     def predict_action_chunk(self, views, instruction, proprio=None):
+        ...         return torch.zeros(len(instruction), 8, 7)
+        ...     def validation_step(self, batch, batch_idx):
+        ...         pass
+        >>> import tempfile
+        >>> trainer = L.Trainer(callbacks=[cb], logger=False, enable_progress_bar=False, enable_model_summary=False,
+        ...                     default_root_dir=tempfile.mkdtemp())
+        >>> _ = trainer.validate(Policy(), torch.utils.data.DataLoader([0]), verbose=False)
+        >>> float(trainer.callback_metrics["val/view/collapse_index"]), cb.last["regime"]
+        (1.0, 'wrist_dominant')
+    """
+
+    def __init__(
+        self,
+        suites: Sequence[str] = LIBERO_SUITES,
+        task_ids: Sequence[int] | Mapping[str, Sequence[int]] = tuple(range(10)),
+        init_states: int | Sequence[int] = 1,
+        conditions: Sequence[str] = DEFAULT_CONDITIONS,
+        *,
+        specs: Sequence[Any] | None = None,
+        every_n_epochs: int | None = 1,
+        every_n_steps: int | None = None,
+        runner: Runner | None = None,
+        runner_kwargs: Mapping[str, Any] | None = None,
+        num_workers: int = 1,
+        video_episodes: int = 1,
+        seed: int = 0,
+        severity: int | None = None,
+        sufficient_ratio: float = DEFAULT_SUFFICIENT_RATIO,
+        dirpath: str | Path | None = None,
+        log_per_suite: bool = True,
+        progress_bar: bool = True,
+        plots: bool = True,
+    ) -> None:
+        super().__init__()
+        if every_n_epochs is not None and every_n_steps is not None:
+            raise ValueError(
+                f"every_n_steps: give either every_n_epochs or every_n_steps, got every_n_epochs={every_n_epochs!r} "
+                f"and every_n_steps={every_n_steps!r} (set every_n_epochs=None)"
+            )
+        if every_n_epochs is None and every_n_steps is None:
+            raise ValueError("every_n_epochs: expected an int >= 1 when every_n_steps is None, got None")
+        for name, v in (("every_n_epochs", every_n_epochs), ("every_n_steps", every_n_steps)):
+            if v is not None and (not _is_nonneg_int(v) or v < 1):
+                raise ValueError(f"{name}: expected None or an int >= 1, got {v!r}")
+        if not _is_nonneg_int(num_workers) or num_workers < 1:
+            raise ValueError(f"num_workers: expected an int >= 1, got {num_workers!r}")
+        if not _is_nonneg_int(video_episodes):
+            raise ValueError(f"video_episodes: expected an int >= 0, got {video_episodes!r}")
+        if not _is_nonneg_int(seed):
+            raise ValueError(f"seed: expected an int >= 0, got {seed!r}")
+        if isinstance(sufficient_ratio, bool) or not isinstance(sufficient_ratio, (int, float)):
+            raise ValueError(f"sufficient_ratio: expected a number in (0, 1], got {sufficient_ratio!r}")
+        if not 0.0 < float(sufficient_ratio) <= 1.0:
+            raise ValueError(f"sufficient_ratio: expected a number in (0, 1], got {sufficient_ratio!r}")
+        if runner is not None and not callable(runner):
+            raise ValueError(
+                f"runner: expected a callable runner(policy, specs, **kwargs), got {type(runner).__name__}"
+            )
+        if runner_kwargs is not None and not isinstance(runner_kwargs, Mapping):
+            raise ValueError(f"runner_kwargs: expected a mapping, got {type(runner_kwargs).__name__}")
+        if specs is not None:
+            specs = list(specs)
+            if not specs:
+                raise ValueError("specs: expected a non-empty sequence of EpisodeSpec, got an empty one")
+            for i, s in enumerate(specs):
+                cond, suite = _spec_field(s, "condition", "clean"), _spec_field(s, "suite")
+                if not isinstance(suite, str):
+                    raise ValueError(f"specs[{i}]: expected an EpisodeSpec with a suite name, got {s!r}")
+                parse_condition(cond)
+            self._plan = specs
+        else:
+            self._plan = build_episode_plan(suites, task_ids, init_states, conditions, seed=seed, severity=severity)
+        self._conditions = list(dict.fromkeys(_spec_field(s, "condition", "clean") for s in self._plan))
+        self._suites = list(dict.fromkeys(_spec_field(s, "suite") for s in self._plan))
+        self._every_n_epochs = every_n_epochs
+        self._every_n_steps = every_n_steps
+        self._runner = runner
+        self._runner_kwargs = dict(runner_kwargs or {})
+        self._num_workers = num_workers
+        self._video_episodes = video_episodes
+        self._sufficient_ratio = float(sufficient_ratio)
+        self._dirpath = None if dirpath is None else Path(dirpath)
+        self._log_per_suite = bool(log_per_suite)
+        self._progress_bar = bool(progress_bar)
+        self._plots = bool(plots)
+        self._last_epoch = -1
+        self._last_bucket = 0
+        self.history: list[dict[str, Any]] = []
+        """One entry per evaluation: ``step``, ``epoch``, ``rates`` (pooled per condition), ``collapse_index``,
+        ``regime``; saved in checkpoints and drawn in ``curves.png``."""
+        self.last: dict[str, Any] = {}
+        """Summary of the last evaluation (what ``summary.json`` holds)."""
+
+    @property
+    def plan(self) -> list[Any]:
+        """The episode plan (a copy)."""
+        return list(self._plan)
+
+    @property
+    def state_key(self) -> str:
+        return self._generate_state_key(conditions=tuple(self._conditions), suites=tuple(self._suites))
+
+    # --------------------------------------------------------------------------------------- hooks
+    @override
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        if stage in ("fit", "validate") and not callable(getattr(pl_module, "predict_action_chunk", None)):
+            raise AttributeError(
+                f"{type(pl_module).__name__} has no predict_action_chunk(views, instruction, proprio=None): "
+                "ClosedLoopEvalCallback needs the policy protocol"
+            )
+
+    def _due(self, trainer: L.Trainer) -> bool:
+        if trainer.sanity_checking:
+            return False
+        if trainer.state.fn != "fit":
+            return True
+        if self._every_n_steps is not None:
+            bucket = trainer.global_step // self._every_n_steps
+            if bucket > self._last_bucket:
+                self._last_bucket = bucket
+                return True
+            return False
+        assert self._every_n_epochs is not None
+        epoch = trainer.current_epoch
+        if (epoch + 1) % self._every_n_epochs == 0 and epoch != self._last_epoch:
+            self._last_epoch = epoch
+            return True
+        return False
+
+    @override
+    def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if not self._due(trainer):
+            return
+        self.evaluate(trainer, pl_module)
+
+    # --------------------------------------------------------------------------------------- evaluation
+    def _resolve_runner(self) -> Runner:
+        if self._runner is not None:
+            return self._runner
+        from lightning_vrob.sim.rollout import run_episodes
+
+        return run_episodes
+
+    def _out_dir(self, trainer: L.Trainer) -> Path:
+        if self._dirpath is not None:
+            return self._dirpath
+        base = trainer.log_dir or trainer.default_root_dir  # log_dir broadcasts: called on every rank
+        return Path(base) / "closed_loop"
+
+    def _run_shard(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, shard: list[Any], eval_dir: Path, gathered: bool
+    ) -> list[dict[str, Any]]:
+        runner = self._resolve_runner()
+        names, var_kw = _accepts(runner)
+        rank_zero = trainer.is_global_zero
+        kwargs: dict[str, Any] = {
+            "num_workers": self._num_workers,
+            "results_path": None if gathered or not rank_zero else eval_dir / "episodes.jsonl",
+            "video_dir": eval_dir / "videos" if rank_zero and self._video_episodes > 0 else None,
+            "video_episodes": self._video_episodes if rank_zero else 0,
+        }
+        bar = None
+        if self._progress_bar and rank_zero:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=len(shard), desc="closed-loop eval", unit="episode", leave=False, dynamic_ncols=True)
+            kwargs["progress"] = bar
+        kwargs.update(self._runner_kwargs)
+        kwargs = {k: v for k, v in kwargs.items() if var_kw or k in names}
+        results: list[Any]
+        try:
+            results = list(runner(pl_module, shard, **kwargs)) if shard else []
+        except Exception as err:  # noqa: BLE001 - a broken rollout must never abort training
+            rank_zero_warn(
+                f"ClosedLoopEvalCallback: the runner raised {type(err).__name__}: {err}; the {len(shard)} episodes "
+                f"of rank {trainer.global_rank}'s shard count as failures"
+            )
+            results = [{"success": False, "error": f"runner raised {type(err).__name__}: {err}"} for _ in shard]
+        finally:
+            if bar is not None:
+                if bar.n < bar.total:
+                    bar.update(bar.total - bar.n)
+                bar.close()
+        if len(results) != len(shard):
+            rank_zero_warn(
+                f"ClosedLoopEvalCallback: the runner returned {len(results)} results for {len(shard)} episodes; "
+                "missing episodes count as failures"
+            )
+            results = results[: len(shard)]
+            results += [{"success": False, "error": "no result returned by the runner"}] * (len(shard) - len(results))
+        records = []
+        for spec, res in zip(shard, results, strict=True):
+            rec = _spec_record(spec)
+            rec.pop("spec", None)
+            for k, v in episode_record(res).items():
+                if k != "spec":
+                    rec[k] = v
+            # the plan is the source of truth for what was evaluated
+            rec["suite"], rec["condition"] = _spec_field(spec, "suite"), _spec_field(spec, "condition", "clean")
+            rec["success"] = episode_success(res)
+            rec["crashed"] = episode_crashed(res)
+            records.append(rec)
+        return records
+
+    def evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule) -> dict[str, Any]:
+        """Run the plan now (every rank its shard), log the metrics, write the files; returns the summary."""
+        t0 = time.perf_counter()
+        world, rank = max(int(trainer.world_size), 1), int(trainer.global_rank)
+        step, epoch = int(trainer.global_step), int(trainer.current_epoch)
+        eval_dir = self._out_dir(trainer) / f"epoch={epoch}-step={step}"
+        gathered = world > 1
+        if trainer.is_global_zero:
+            eval_dir.mkdir(parents=True, exist_ok=True)
+        trainer.strategy.barrier("closed_loop_eval_dir")
+        index = list(range(rank, len(self._plan), world))
+        shard = [self._plan[i] for i in index]
+        records = self._run_shard(trainer, pl_module, shard, eval_dir, gathered)
+        for i, rec in zip(index, records, strict=True):
+            rec["plan_index"] = i
+
+        # ---- reduce counts (successes, episodes, crashed) per (condition, suite)
+        keys = [(c, s) for c in self._conditions for s in self._suites]
+        pos = {k: j for j, k in enumerate(keys)}
+        counts = torch.zeros(len(keys), 3, dtype=torch.float64)
+        for rec in records:
+            j = pos[(rec["condition"], rec["suite"])]
+            counts[j, 0] += float(rec["success"])
+            counts[j, 1] += 1.0
+            counts[j, 2] += float(rec["crashed"])
+        dev = pl_module.device
+        counts = counts.to(dev, torch.float64 if dev.type != "mps" else torch.float32)
+        counts = trainer.strategy.reduce(counts, reduce_op="sum").double().cpu()
+
+        summary = self._summarise(keys, counts, step, epoch)
+        self._log(pl_module, summary, sync=world > 1)
+
+        # ---- files (rank zero)
+        all_records = records
+        if gathered:
+            all_records = _gather_records(records, world)
+        summary["seconds"] = time.perf_counter() - t0
+        self.history.append(
+            {
+                "step": step,
+                "epoch": epoch,
+                "rates": dict(summary["rates"]),
+                "collapse_index": summary.get("collapse_index"),
+                "regime": summary.get("regime"),
+            }
+        )
+        if trainer.is_global_zero:
+            self._write(trainer, eval_dir, summary, all_records, gathered)
+        self.last = summary
+        crashed = [r for r in all_records if r["crashed"]]
+        if crashed:
+            errs = "; ".join(
+                f"{r['condition']}/{r['suite']}/task {r.get('task_id')}/init {r.get('init_state')}: {r.get('error')}"
+                for r in crashed[:3]
+            )
+            rank_zero_warn(
+                f"ClosedLoopEvalCallback: {int(summary['crashed'])} episode(s) crashed and count as failures "
+                f"(first: {errs}); see {eval_dir / 'episodes.jsonl'}"
+            )
+        msg = ", ".join(f"{c} {r:.3f}" for c, r in summary["rates"].items())
+        extra = (
+            f"; collapse index {summary['collapse_index']:+.3f}, regime {summary['regime']}"
+            if "regime" in summary
+            else ""
+        )
+        rank_zero_info(f"ClosedLoopEvalCallback: step {step}: {msg}{extra} ({summary['seconds']:.1f}s)")
+        return summary
+
+    def _summarise(self, keys: list[tuple[str, str]], counts: torch.Tensor, step: int, epoch: int) -> dict[str, Any]:
+        per: dict[str, dict[str, list[float]]] = {}
+        for (cond, suite), row in zip(keys, counts.tolist(), strict=True):
+            per.setdefault(cond, {})[suite] = row
+        rates: dict[str, float] = {}
+        suite_rates: dict[str, dict[str, float]] = {}
+        n_crashed = 0.0
+        shift_s = shift_n = 0.0
+        for cond, by_suite in per.items():
+            s = sum(r[0] for r in by_suite.values())
+            n = sum(r[1] for r in by_suite.values())
+            n_crashed += sum(r[2] for r in by_suite.values())
+            rates[cond] = s / n if n else float("nan")
+            suite_rates[cond] = {su: (r[0] / r[1] if r[1] else float("nan")) for su, r in by_suite.items() if r[1]}
+            if cond in SHIFT_AXES:
+                shift_s, shift_n = shift_s + s, shift_n + n
+        summary: dict[str, Any] = {
+            "step": step,
+            "epoch": epoch,
+            "rates": rates,
+            "suite_rates": suite_rates,
+            "counts": {
+                f"{c}/{su}": {"successes": r[0], "episodes": r[1], "crashed": r[2]}
+                for c, d in per.items()
+                for su, r in d.items()
+            },
+            "crashed": n_crashed,
+        }
+        if shift_n:
+            summary["shift_total"] = shift_s / shift_n
+        if all(c in rates and math.isfinite(rates[c]) for c in ("clean", "blackout_third", "blackout_wrist")):
+            c, t, w = rates["clean"], rates["blackout_third"], rates["blackout_wrist"]
+            summary["collapse_index"] = collapse_index(c, t, w)
+            summary["regime"] = regime(c, t, w, sufficient_ratio=self._sufficient_ratio)
+            summary["regime_code"] = REGIME_CODES[summary["regime"]]
+        return summary
+
+    def _log(self, pl_module: L.LightningModule, summary: dict[str, Any], sync: bool) -> None:
+        def log(name: str, value: float) -> None:
+            pl_module.log(name, float(value), on_step=False, on_epoch=True, sync_dist=sync, batch_size=1)
+
+        for cond, rate in summary["rates"].items():
+            if math.isfinite(rate):
+                log(rollout_metric_name(cond), rate)
+            if self._log_per_suite:
+                for suite, r in summary["suite_rates"][cond].items():
+                    log(rollout_metric_name(cond, suite), r)
+        if "shift_total" in summary:
+            log("val/rollout/shift_total/success", summary["shift_total"])
+        log("val/rollout/crashed", summary["crashed"])
+        if "collapse_index" in summary:
+            log("val/view/collapse_index", summary["collapse_index"])
+            log("val/view/regime", summary["regime_code"])
+
+    def _write(
+        self, trainer: L.Trainer, eval_dir: Path, summary: dict[str, Any], records: list[dict[str, Any]], gathered: bool
+    ) -> None:
+        jsonl = eval_dir / "episodes.jsonl"
+        if gathered or not jsonl.exists():
+            # DDP: the merged shards; single process: only if the runner did not write its own JSONL
+            with jsonl.open("w") as f:
+                for rec in sorted(records, key=lambda r: r["plan_index"]):
+                    f.write(json.dumps(_jsonable(rec)) + "\n")
+        with (eval_dir / "summary.json").open("w") as f:
+            json.dump(_jsonable(summary), f, indent=2)
+        if self._plots:
+            from lightning_vrob.plots import plot_curves, plot_reliance_map
+
+            try:
+                plot_reliance_map(
+                    summary["rates"],
+                    eval_dir / "reliance_map.png",
+                    title=f"step {summary['step']}",
+                    sufficient_ratio=self._sufficient_ratio,
+                    regime=summary.get("regime"),
+                )
+            except ValueError:
+                pass  # no corruption pair in the plan: nothing to map
+            plot_curves(self.history, eval_dir.parent / "curves.png", title="closed-loop success")
+        self._log_videos(trainer, eval_dir, records, summary["step"])
+
+    def _log_videos(self, trainer: L.Trainer, eval_dir: Path, records: list[dict[str, Any]], step: int) -> None:
+        if self._video_episodes <= 0:
+            return
+        paths: dict[str, list[str]] = {}
+        for rec in records:
+            p = rec.get("video_path")
+            if p and Path(p).is_file():
+                paths.setdefault(rec["condition"], []).append(str(p))
+        if not paths:
+            found = sorted((eval_dir / "videos").glob("**/*.mp4"))
+            for p in found:
+                cond = next((c for c in self._conditions if c in p.stem.split("-") or p.stem.startswith(c)), "all")
+                paths.setdefault(cond, []).append(str(p))
+        for logger in trainer.loggers:
+            log_video = getattr(logger, "log_video", None)
+            if not callable(log_video):
+                continue
+            for cond, vids in paths.items():
+                vids = vids[: self._video_episodes]
+                try:
+                    log_video(key=f"val/rollout/{cond}/video", videos=vids, step=step, format=["mp4"] * len(vids))
+                except Exception as err:  # noqa: BLE001 - a logger failure must not abort training
+                    rank_zero_warn(f"ClosedLoopEvalCallback: {type(logger).__name__}.log_video failed: {err}")
+
+    # --------------------------------------------------------------------------------------- state
+    @override
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "history": [_jsonable(h) for h in self.history],
+            "last_epoch": self._last_epoch,
+            "last_bucket": self._last_bucket,
+        }
+
+    @override
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.history = [dict(h) for h in state_dict.get("history", [])]
+        for h in self.history:
+            if h.get("collapse_index") is None:
+                h["collapse_index"] = None
+        self._last_epoch = int(state_dict.get("last_epoch", -1))
+        self._last_bucket = int(state_dict.get("last_bucket", 0))
+
+
+def _gather_records(records: list[dict[str, Any]], world: int) -> list[dict[str, Any]]:
+    """All ranks' episode records (``torch.distributed.all_gather_object``; records are small dicts)."""
+    import torch.distributed as dist
+
+    if not (dist.is_available() and dist.is_initialized()):
+        return records
+    out: list[Any] = [None] * world
+    dist.all_gather_object(out, [_jsonable(r) for r in records])
+    return [r for part in out for r in (part or [])]

@@ -1,0 +1,468 @@
+r"""
+Fast adversarial training
+=========================
+
+:class:`FastATCallback` replaces the camera views of a training batch by FGSM-with-random-start (Fast-AT,
+Wong et al. 2020) or PGD-k perturbations before ``training_step`` sees them, as in the paper's Direct AT,
+SFT->AT and SFT->AT+Swap recipes (``l_inf``, ``eps = 1/255``, step ``eps``, uniform random start, both views
+jointly, ``eps`` ramped from 0 over the first 500 optimiser steps).
+
+How it works, and why it is safe:
+
+- The batch dict is edited in ``on_train_batch_start`` (``batch["views"] = adversarial views``); Lightning
+  passes the same dict to ``training_step``, so the module trains on the perturbed input and needs no change
+  beyond the protocol method ``action_loss(batch) -> Tensor``.
+- The attack forward runs inside ``trainer.precision_plugin.forward_context()``: the same autocast as the
+  training step (e.g. ``bf16-mixed``). Under float16 autocast the loss is multiplied by the GradScaler's scale
+  before differentiation (the step direction is scale-invariant) to avoid underflow.
+- Gradients come from ``torch.autograd.grad`` w.r.t. the perturbation only: parameter ``.grad`` is untouched,
+  so nothing leaks into gradients accumulated over micro-batches (a plain ``loss.backward()`` would leak,
+  because Lightning zeroes gradients only at the start of an accumulation window). Weight gradients are not
+  even computed, only the input gradient.
+- ``pl_module`` in a callback hook is the unwrapped LightningModule, so the attack forward does not go through
+  the DDP wrapper, and because no parameter receives a gradient, no DDP reducer hook fires: there is no
+  gradient synchronisation to suppress and ``no_sync`` is not needed (nor would it help: it only defers the
+  all-reduce of a backward that does go through the wrapper). Sharded strategies (FSDP, DeepSpeed, model
+  parallel) need the forward to go through the wrapper and are rejected in ``setup``.
+- The global RNG state (CPU and the views' CUDA device) is forked around the attack, so dropout masks or
+  flow-matching noise of the training step are the ones a clean run would draw: after the step, parameter
+  gradients equal those of a clean run on the perturbed input, bit for bit on CPU float32.
+- By default the attack runs in the module's current (training) mode, as Fast-AT does; BatchNorm running
+  statistics updated by the attack forward are restored afterwards. ``model_mode="eval"`` switches to eval for
+  the attack and restores every submodule's own mode.
+- Randomness is a pure function of ``(seed, global rank, micro-batch counter)`` and the on/off decision of a
+  step of ``(schedule_seed, trainer.global_step)`` (see :mod:`lightning_vrob.callbacks._schedule`): random
+  starts differ across DDP ranks, all ranks attack on the same steps, and a resumed run reproduces the
+  perturbations of an uninterrupted one (the counter is in ``state_dict``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Mapping, MutableMapping, Sequence
+from contextlib import contextmanager
+from typing import Any, Literal
+
+import lightning as L
+import torch
+from lightning.fabric.utilities.exceptions import MisconfigurationException
+from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.utilities import rank_zero_warn
+from torch import Tensor
+from torch.nn.modules.batchnorm import _BatchNorm
+from typing_extensions import override
+
+from lightning_vrob.attacks import NORMS, VIEW_SETS, pgd, perturbation_norms, resolve_eps, resolve_target_views
+from lightning_vrob.batch import VIEW_NAMES, replace_views
+from lightning_vrob.callbacks._schedule import StepSchedule, mix_seed, validate_int
+
+_SHARDED = ("FSDPStrategy", "DeepSpeedStrategy", "ModelParallelStrategy", "XLAFSDPStrategy")
+_STREAM_ATTACK = 0xA77AC
+_STREAM_GUARD = 0x6A4D
+
+
+def check_protocol(pl_module: L.LightningModule, who: str) -> None:
+    """Raise ``MisconfigurationException`` unless ``pl_module`` has a callable ``action_loss(batch)``."""
+    fn = getattr(pl_module, "action_loss", None)
+    if not callable(fn):
+        raise MisconfigurationException(
+            f"{who} needs the LightningModule to implement `action_loss(batch) -> Tensor` (a scalar loss that is "
+            f"differentiable w.r.t. batch['views']); {type(pl_module).__name__} has no such method"
+        )
+
+
+def check_strategy(trainer: L.Trainer, who: str) -> None:
+    """Reject strategies whose model must be called through the wrapper (sharded parameters)."""
+    names = {c.__name__ for c in type(trainer.strategy).__mro__}
+    bad = names.intersection(_SHARDED)
+    if bad:
+        raise MisconfigurationException(
+            f"{who} runs its extra forward on the unwrapped LightningModule, which is not valid under "
+            f"{type(trainer.strategy).__name__} (sharded parameters); use a DDP or single-device strategy"
+        )
+
+
+def views_of(batch: Any, who: str, needed: Sequence[str]) -> dict[str, Tensor]:
+    """The views dict of a contract batch, with a clear error if the batch does not follow the contract."""
+    if not isinstance(batch, MutableMapping) or not isinstance(batch.get("views"), Mapping):
+        raise MisconfigurationException(
+            f"{who} expects dict batches with batch['views'] = {{'third': (B,3,H,W), 'wrist': (B,3,H,W)}}; got "
+            f"{type(batch).__name__}" + (f" with keys {sorted(batch)}" if isinstance(batch, Mapping) else "")
+        )
+    views = batch["views"]
+    missing = [v for v in needed if v not in views]
+    if missing:
+        raise MisconfigurationException(f"{who}: batch['views'] has no view(s) {missing}; got {sorted(views)}")
+    return dict(views)
+
+
+@contextmanager
+def fork_rng_for(device: torch.device) -> Iterator[None]:
+    """Fork the global RNG of the CPU and of ``device`` (if it is an accelerator) for the duration."""
+    if device.type == "cuda":
+        idx = device.index if device.index is not None else torch.cuda.current_device()
+        ctx = torch.random.fork_rng(devices=[idx], device_type="cuda")
+    else:
+        ctx = torch.random.fork_rng(devices=[])
+    with ctx:
+        yield
+
+
+@contextmanager
+def attack_mode(module: torch.nn.Module, mode: Literal["train", "eval"]) -> Iterator[None]:
+    """Run a block in ``mode`` and leave no trace: every submodule's ``training`` flag and the BatchNorm running
+    statistics are exactly as before afterwards."""
+    flags = [(m, m.training) for m in module.modules()] if mode == "eval" else []
+    bn_state = [
+        (m, [t.clone() for t in (m.running_mean, m.running_var, m.num_batches_tracked) if t is not None])
+        for m in module.modules()
+        if isinstance(m, _BatchNorm) and m.training and m.track_running_stats and mode == "train"
+    ]
+    try:
+        if mode == "eval":
+            module.eval()
+        yield
+    finally:
+        for m, flag in flags:
+            m.training = flag
+        with torch.no_grad():
+            for m, saved in bn_state:
+                live = [t for t in (m.running_mean, m.running_var, m.num_batches_tracked) if t is not None]
+                for dst, src in zip(live, saved, strict=True):
+                    dst.copy_(src)
+
+
+def _loss_of(outputs: Any) -> Tensor | None:
+    if isinstance(outputs, Tensor):
+        return outputs
+    if isinstance(outputs, Mapping) and isinstance(outputs.get("loss"), Tensor):
+        return outputs["loss"]
+    return None
+
+
+class FastATCallback(Callback):
+    r"""Fast adversarial training (FGSM with random start, or PGD-k) on the camera views.
+
+    On each adversarial step the views of the batch are replaced by ``clip(x + delta)`` where ``delta`` starts
+    at ``U(-eps, eps)`` per pixel (``l_inf``; for ``l2`` a random direction scaled to a radius ``U(0, eps)``
+    per sample and view), takes ``steps`` steps of size ``alpha`` along ``sign(grad)`` (``l_inf``) or
+    ``grad / ||grad||_2`` per sample and view (``l2``), each projected onto the view's ``eps``-ball and
+    clamped to ``[0, 1]``. See the module docstring for the mechanics (autocast, accumulation, DDP, RNG).
+
+    Logged (on step): ``train/at/active``, ``train/at/eps`` (the ramped budget; per view as
+    ``train/at/eps/<view>`` when budgets differ), ``train/at/adv_loss`` (the training loss on the perturbed
+    batch, free), ``train/at/delta_linf/<view>`` and ``train/at/delta_l2/<view>`` (max and mean per-sample norm
+    of the applied perturbation), ``train/at/clean_loss`` if ``log_clean_loss`` (one extra forward), and the
+    guard's ``train/at/guard_{clean,fgsm,pgd}_loss``, ``train/at/guard_gap`` (= PGD - FGSM loss) and
+    ``train/at/guard_efficiency`` (= (FGSM - clean) / (PGD - clean)).
+
+    Args:
+        eps: perturbation budget in ``[0, 1]`` pixel units (default ``1/255``); a float for every attacked view
+            or a per-view dict (e.g. ``{"third": 2/255, "wrist": 1/255}``).
+        alpha: step size at the full budget (``None``: ``eps`` for one step, ``2.5 * eps / steps`` for PGD);
+            ramped together with ``eps``.
+        steps: 1 = Fast-AT (FGSM-RS); ``k > 1`` = PGD-k with the same projection.
+        norm: ``"linf"`` or ``"l2"``.
+        views: ``"both"`` (joint perturbation of the two streams with independent per-view budgets, the paper),
+            ``"third"`` or ``"wrist"`` (the other view is passed through bit-identical).
+        prob: fraction of optimiser steps that are adversarial (1.0; the AT+Swap recipe uses 0.75).
+        ramp_steps: ``eps`` grows linearly from 0 to its target over this many optimiser steps
+            (``trainer.global_step``); 0 disables the ramp.
+        seed: seed of the random starts (offset by the global rank, so ranks differ).
+        schedule_seed: seed of the step schedule; share it with a
+            :class:`~lightning_vrob.callbacks.view_swap.ViewSwapCallback` to make them exclusive per step.
+        schedule_offset: the step is adversarial when ``u(schedule_seed, step)`` is in
+            ``[schedule_offset, schedule_offset + prob)``.
+        model_mode: ``"train"`` (attack in the current mode, BatchNorm statistics restored) or ``"eval"``.
+        log_clean_loss: also compute and log the clean loss (one extra forward without gradient).
+        guard_every_n_steps: every N optimiser steps, run a PGD-``guard_steps`` check on the current batch
+            (catastrophic-overfitting guard); ``None`` disables it.
+        guard_steps: PGD steps of the guard check.
+        guard_ratio: warn when FGSM reaches less than this fraction of the PGD loss increase over the clean
+            loss (catastrophic overfitting: the single step no longer finds the adversarial direction).
+
+    Raises:
+        ValueError: an argument is invalid (the message names the argument and the value).
+        MisconfigurationException: in ``setup``, if the module has no ``action_loss`` or the strategy shards
+            the model; during training, if a batch does not follow the batch contract.
+
+    About the guard: catastrophic overfitting (Wong et al. 2020) is the state where the single FGSM step stops
+    increasing the loss while a multi-step attack still does, i.e. the FGSM loss falls far *below* the PGD
+    loss. The guard therefore warns when ``guard_efficiency < guard_ratio`` (only if PGD raises the loss at
+    all); an FGSM loss slightly above the PGD loss is normal noise (e.g. under bf16) and is only logged.
+
+    Example::
+
+        from lightning import Trainer
+        from lightning_vrob.callbacks.fast_at import FastATCallback
+        from lightning_vrob.callbacks.view_swap import ViewSwapCallback
+
+        # Direct AT / SFT->AT: l_inf 1/255, step 1/255, both views, ramp over 500 steps
+        trainer = Trainer(callbacks=[FastATCallback()])
+        # SFT->AT+Swap: AT on 75% of the optimiser steps, View Swap on the other 25%
+        trainer = Trainer(callbacks=[FastATCallback(prob=0.75),
+                                     ViewSwapCallback(prob=0.25, schedule_offset=0.75)])
+
+    >>> cb = FastATCallback(eps=2 / 255, views="third", ramp_steps=0)
+    >>> cb.target_views, round(cb.eps_at(0)["third"] * 255, 6)
+    (('third',), 2.0)
+    >>> FastATCallback(norm="l1")
+    Traceback (most recent call last):
+    ...
+    ValueError: norm: expected one of ['linf', 'l2'], got 'l1'
+    """
+
+    def __init__(
+        self,
+        eps: float | Mapping[str, float] = 1 / 255,
+        *,
+        alpha: float | Mapping[str, float] | None = None,
+        steps: int = 1,
+        norm: Literal["linf", "l2"] = "linf",
+        views: Literal["both", "third", "wrist"] = "both",
+        prob: float = 1.0,
+        ramp_steps: int = 500,
+        seed: int = 0,
+        schedule_seed: int = 0,
+        schedule_offset: float = 0.0,
+        model_mode: Literal["train", "eval"] = "train",
+        log_clean_loss: bool = False,
+        guard_every_n_steps: int | None = None,
+        guard_steps: int = 10,
+        guard_ratio: float = 0.5,
+    ) -> None:
+        super().__init__()
+        if norm not in NORMS:
+            raise ValueError(f"norm: expected one of {list(NORMS)}, got {norm!r}")
+        if not isinstance(views, str) or views not in VIEW_SETS:
+            raise ValueError(f"views: expected one of {list(VIEW_SETS)}, got {views!r}")
+        self.target_views = resolve_target_views(views)
+        if isinstance(eps, Mapping):
+            unknown = sorted(set(eps) - set(VIEW_NAMES))
+            if unknown:
+                raise ValueError(f"eps: unknown view(s) {unknown} in {dict(eps)!r}; views are {list(VIEW_NAMES)}")
+        self._eps = resolve_eps(eps, self.target_views)
+        if max(self._eps.values()) > 1.0:
+            raise ValueError(f"eps: expected a budget in [0, 1] pixel units (1/255 = one grey level), got {eps!r}")
+        self._alpha: dict[str, float] | None = None
+        if alpha is not None:
+            try:
+                self._alpha = resolve_eps(alpha, self.target_views)
+            except ValueError as err:
+                raise ValueError(str(err).replace("eps:", "alpha:", 1) + f" (alpha={alpha!r})") from None
+            if min(self._alpha.values()) <= 0:
+                raise ValueError(f"alpha: expected a step size > 0, got {alpha!r}")
+        self.steps = validate_int("steps", steps, minimum=1)
+        self.norm = norm
+        self.views = views
+        self.ramp_steps = validate_int("ramp_steps", ramp_steps, minimum=0)
+        self.seed = validate_int("seed", seed)
+        self.schedule = StepSchedule(prob, schedule_offset, schedule_seed)
+        if model_mode not in ("train", "eval"):
+            raise ValueError(f"model_mode: expected 'train' or 'eval', got {model_mode!r}")
+        self.model_mode: Literal["train", "eval"] = model_mode
+        if not isinstance(log_clean_loss, bool):
+            raise ValueError(f"log_clean_loss: expected a bool, got {log_clean_loss!r}")
+        self.log_clean_loss = log_clean_loss
+        if guard_every_n_steps is not None:
+            validate_int("guard_every_n_steps", guard_every_n_steps, minimum=1)
+        self.guard_every_n_steps = guard_every_n_steps
+        self.guard_steps = validate_int("guard_steps", guard_steps, minimum=1)
+        if not isinstance(guard_ratio, (int, float)) or isinstance(guard_ratio, bool) or not 0 <= guard_ratio <= 1:
+            raise ValueError(f"guard_ratio: expected a number in [0, 1], got {guard_ratio!r}")
+        self.guard_ratio = float(guard_ratio)
+
+        self._batches_seen = 0
+        self._generators: dict[torch.device, torch.Generator] = {}
+        self._active_batch = False
+        self._guard_done_step = -1
+        self.last_guard: dict[str, float] | None = None  # the latest guard measurements (for inspection)
+
+    @property
+    def prob(self) -> float:
+        """Fraction of optimiser steps that are adversarial."""
+        return self.schedule.prob
+
+    # ------------------------------------------------------------------------------------------- public
+
+    def eps_at(self, step: int) -> dict[str, float]:
+        """The per-view budget at optimiser step ``step`` (after the linear ramp)."""
+        f = 1.0 if self.ramp_steps == 0 else min(1.0, max(step, 0) / self.ramp_steps)
+        return {v: e * f for v, e in self._eps.items()}
+
+    def alpha_at(self, step: int) -> dict[str, float]:
+        """The per-view step size at optimiser step ``step`` (ramped with ``eps``)."""
+        eps_now = self.eps_at(step)
+        if self._alpha is None:
+            return {v: e if self.steps == 1 else 2.5 * e / self.steps for v, e in eps_now.items()}
+        f = 1.0 if self.ramp_steps == 0 else min(1.0, max(step, 0) / self.ramp_steps)
+        return {v: a * f for v, a in self._alpha.items()}
+
+    def is_active(self, step: int) -> bool:
+        """Whether optimiser step ``step`` is adversarial (the same answer on every rank)."""
+        return self.schedule.active(step)
+
+    # ------------------------------------------------------------------------------------------- hooks
+
+    @override
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        if stage != "fit":
+            return
+        check_protocol(pl_module, type(self).__name__)
+        check_strategy(trainer, type(self).__name__)
+
+    def _generator(self, device: torch.device, rank: int, counter: int, stream: int) -> torch.Generator:
+        gen = self._generators.get(device)
+        if gen is None:
+            gen = torch.Generator(device=device)
+            self._generators[device] = gen
+        gen.manual_seed(mix_seed(self.seed, stream, rank, counter))
+        return gen
+
+    def _loss_scale(self, trainer: L.Trainer) -> float:
+        scaler = getattr(trainer.precision_plugin, "scaler", None)
+        if scaler is None or not hasattr(scaler, "get_scale"):
+            return 1.0
+        scale = float(scaler.get_scale())
+        return scale if math.isfinite(scale) and scale > 0 else 1.0
+
+    @override
+    def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, batch_idx: int):
+        counter = self._batches_seen
+        self._batches_seen += 1
+        self._active_batch = False
+        step = trainer.global_step
+        views = views_of(batch, type(self).__name__, self.target_views)
+        bsz = int(views[self.target_views[0]].shape[0])
+        active = self.is_active(step)
+        eps_now = self.eps_at(step)
+        pl_module.log("train/at/active", float(active), on_step=True, on_epoch=False, batch_size=bsz)
+        pl_module.log("train/at/eps", max(eps_now.values()), on_step=True, on_epoch=False, batch_size=bsz)
+        if len(set(self._eps.values())) > 1:
+            for v, e in eps_now.items():
+                pl_module.log(f"train/at/eps/{v}", e, on_step=True, on_epoch=False, batch_size=bsz)
+        if not active:
+            return
+        self._active_batch = True
+        if max(eps_now.values()) <= 0.0:  # start of the ramp: the perturbation is exactly 0
+            return
+
+        device = views[self.target_views[0]].device
+        gen = self._generator(device, trainer.global_rank, counter, _STREAM_ATTACK)
+
+        def loss_fn(v: dict[str, Tensor]) -> Tensor:
+            return pl_module.action_loss(replace_views(batch, v))
+
+        scale = self._loss_scale(trainer)
+        with fork_rng_for(device), attack_mode(pl_module, self.model_mode), trainer.precision_plugin.forward_context():
+            adv = pgd(
+                loss_fn,
+                views,
+                eps_now,
+                self.steps,
+                alpha=self.alpha_at(step),
+                norm=self.norm,
+                target_views=self.target_views,
+                generator=gen,
+                random_init=True,
+                loss_scale=scale,
+            )
+            with torch.no_grad():
+                if self.log_clean_loss:
+                    clean_loss = loss_fn(views).detach().float()
+                    pl_module.log("train/at/clean_loss", clean_loss, on_step=True, on_epoch=False, batch_size=bsz)
+                if self._guard_due(step):
+                    self._run_guard(trainer, pl_module, loss_fn, views, adv, eps_now, counter, scale, bsz)
+
+        for v in self.target_views:
+            linf, l2 = perturbation_norms(views[v], adv[v])
+            pl_module.log(f"train/at/delta_linf/{v}", linf, on_step=True, on_epoch=False, batch_size=bsz)
+            pl_module.log(f"train/at/delta_l2/{v}", l2, on_step=True, on_epoch=False, batch_size=bsz)
+        batch["views"] = adv
+
+    @override
+    def on_train_batch_end(
+        self, trainer: L.Trainer, pl_module: L.LightningModule, outputs: Any, batch: Any, batch_idx: int
+    ) -> None:
+        if not self._active_batch:
+            return
+        self._active_batch = False
+        loss = _loss_of(outputs)
+        if loss is not None:
+            if pl_module.automatic_optimization:  # Lightning divides the returned loss by the accumulation
+                loss = loss * trainer.accumulate_grad_batches
+            bsz = int(batch["views"][self.target_views[0]].shape[0])
+            pl_module.log("train/at/adv_loss", loss.detach().float(), on_step=True, on_epoch=False, batch_size=bsz)
+
+    # ------------------------------------------------------------------------------------------- guard
+
+    def _guard_due(self, step: int) -> bool:
+        n = self.guard_every_n_steps
+        return n is not None and step % n == 0 and step != self._guard_done_step
+
+    def _run_guard(
+        self,
+        trainer: L.Trainer,
+        pl_module: L.LightningModule,
+        loss_fn: Any,
+        views: dict[str, Tensor],
+        adv: dict[str, Tensor],
+        eps_now: dict[str, float],
+        counter: int,
+        scale: float,
+        bsz: int,
+    ) -> None:
+        """PGD-k check on the current batch vs the FGSM perturbation just computed (rank-local)."""
+        self._guard_done_step = trainer.global_step
+        device = views[self.target_views[0]].device
+        gen = self._generator(device, trainer.global_rank, counter, _STREAM_GUARD)
+        clean = float(loss_fn(views))
+        fgsm = float(loss_fn(adv))
+        strong = pgd(
+            loss_fn,
+            views,
+            eps_now,
+            self.guard_steps,
+            norm=self.norm,
+            target_views=self.target_views,
+            generator=gen,
+            loss_scale=scale,
+        )
+        pgd_loss = float(loss_fn(strong))
+        log = {"guard_clean_loss": clean, "guard_fgsm_loss": fgsm, "guard_pgd_loss": pgd_loss}
+        log["guard_gap"] = pgd_loss - fgsm
+        rise = pgd_loss - clean
+        if rise > 1e-12:
+            log["guard_efficiency"] = (fgsm - clean) / rise
+        for k, val in log.items():
+            pl_module.log(f"train/at/{k}", val, on_step=True, on_epoch=False, batch_size=bsz)
+        self.last_guard = log
+        step = trainer.global_step
+        eff = log.get("guard_efficiency")
+        if eff is not None and eff < self.guard_ratio:
+            rank_zero_warn(
+                f"FastATCallback guard (step {step}): FGSM reaches {eff:.0%} of the PGD-{self.guard_steps} loss "
+                f"increase (clean {clean:.6g}, FGSM {fgsm:.6g}, PGD {pgd_loss:.6g}): catastrophic overfitting "
+                "suspected (the single step no longer finds the ascent direction); lower eps or alpha, or use more "
+                "attack steps"
+            )
+
+    # ------------------------------------------------------------------------------------------- state
+
+    @override
+    def state_dict(self) -> dict[str, Any]:
+        return {"version": 1, "batches_seen": self._batches_seen, "seed": self.seed}
+
+    @override
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._batches_seen = int(state_dict.get("batches_seen", 0))
+        self.seed = int(state_dict.get("seed", self.seed))
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(eps={self._eps}, steps={self.steps}, norm={self.norm!r}, views={self.views!r}, "
+            f"prob={self.prob}, ramp_steps={self.ramp_steps})"
+        )
+
+
+__all__ = ["FastATCallback", "check_protocol", "check_strategy", "views_of"]

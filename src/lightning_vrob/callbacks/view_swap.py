@@ -1,0 +1,197 @@
+r"""
+View Swap
+=========
+
+:class:`ViewSwapCallback` implements the paper's View Swap (Sec. 5.1): on a fraction ``prob`` of the optimiser
+steps, every sample of the batch gets one of its two views (chosen uniformly) replaced by the same view of
+another sample, ``sigma(i)`` for a random derangement ``sigma`` of the minibatch. The other view, the
+instruction, proprio and the action target stay, so the swapped view is plausible but unreliable for the
+current task. ``mode="dropout"`` is the matched View Dropout baseline (the chosen view is blacked out),
+``mode="noise"`` replaces it by uniform noise.
+
+Like :class:`~lightning_vrob.callbacks.fast_at.FastATCallback`, the callback edits ``batch["views"]`` in
+``on_train_batch_start``, decides on/off per optimiser step from ``(schedule_seed, trainer.global_step)``
+(the same on every rank) and draws its randomness from ``(seed, global rank, micro-batch counter)``, which is
+in its ``state_dict`` (resumed runs reproduce the swaps). The cost is two batched gathers: no forward pass.
+
+Composition with Fast-AT, the paper's SFT->AT+Swap (AT on 75% of steps, Swap on 25%, mutually exclusive):
+give both callbacks the same ``schedule_seed`` and disjoint windows, i.e. ``FastATCallback(prob=0.75)`` and
+``ViewSwapCallback(prob=0.25, schedule_offset=0.75)``, or use :func:`at_plus_swap`.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import lightning as L
+import torch
+from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.utilities import rank_zero_warn
+from typing_extensions import override
+
+from lightning_vrob.attacks import VIEW_SETS, resolve_target_views
+from lightning_vrob.batch import VIEW_NAMES
+from lightning_vrob.callbacks._schedule import StepSchedule, mix_seed, validate_int, validate_prob
+from lightning_vrob.callbacks.fast_at import FastATCallback, views_of
+from lightning_vrob.views import dropout_views, swap_views
+
+_STREAM_SWAP = 0x5AA9
+MODES = ("swap", "dropout", "noise")
+
+
+class ViewSwapCallback(Callback):
+    r"""Replace one view per sample by the same view of another sample (or black it out) on a fraction of steps.
+
+    Logged (on step): ``train/swap/active`` (0/1) and, on active steps, ``train/swap/frac_third`` (fraction
+    of the batch whose third-person view was replaced) and ``train/swap/frac_samples`` (fraction of the batch
+    with a replaced view).
+
+    Args:
+        prob: fraction of optimiser steps with a swap (0.25, the paper).
+        mode: ``"swap"`` (View Swap), ``"dropout"`` (black-out of the chosen view, the matched baseline) or
+            ``"noise"`` (``U(0, 1)`` pixels).
+        views: views that may be chosen: ``"both"`` (uniform choice, the paper), ``"third"`` or ``"wrist"``.
+        sample_prob: fraction of the samples of an active step that are changed (1.0, the paper).
+        seed: seed of the per-batch draws (offset by the global rank).
+        schedule_seed: seed of the step schedule (share it with ``FastATCallback`` for exclusive steps).
+        schedule_offset: the step is active when ``u(schedule_seed, step)`` is in
+            ``[schedule_offset, schedule_offset + prob)``.
+
+    Raises:
+        ValueError: an argument is invalid (the message names the argument and the value).
+        MisconfigurationException: a batch does not follow the batch contract.
+
+    A batch of size 1 cannot be swapped: the callback warns once and leaves such batches unchanged.
+
+    Example::
+
+        from lightning import Trainer
+        trainer = Trainer(callbacks=[ViewSwapCallback(prob=0.25)])        # SFT->Swap
+        trainer = Trainer(callbacks=at_plus_swap(at_prob=0.75))           # SFT->AT+Swap
+
+    >>> cb = ViewSwapCallback(prob=0.25, schedule_offset=0.75)
+    >>> round(sum(cb.is_active(t) for t in range(10_000)) / 10_000, 2)
+    0.25
+    >>> ViewSwapCallback(mode="shuffle")
+    Traceback (most recent call last):
+    ...
+    ValueError: mode: expected one of ['swap', 'dropout', 'noise'], got 'shuffle'
+    """
+
+    def __init__(
+        self,
+        prob: float = 0.25,
+        *,
+        mode: Literal["swap", "dropout", "noise"] = "swap",
+        views: Literal["both", "third", "wrist"] = "both",
+        sample_prob: float = 1.0,
+        seed: int = 0,
+        schedule_seed: int = 0,
+        schedule_offset: float = 0.0,
+    ) -> None:
+        super().__init__()
+        if mode not in MODES:
+            raise ValueError(f"mode: expected one of {list(MODES)}, got {mode!r}")
+        if not isinstance(views, str) or views not in VIEW_SETS:
+            raise ValueError(f"views: expected one of {list(VIEW_SETS)}, got {views!r}")
+        self.mode = mode
+        self.views = views
+        self.target_views = resolve_target_views(views)
+        self.sample_prob = validate_prob("sample_prob", sample_prob)
+        self.seed = validate_int("seed", seed)
+        self.schedule = StepSchedule(prob, schedule_offset, schedule_seed)
+        self._batches_seen = 0
+        self._warned_single = False
+
+    @property
+    def prob(self) -> float:
+        """Fraction of optimiser steps with a view intervention."""
+        return self.schedule.prob
+
+    def is_active(self, step: int) -> bool:
+        """Whether optimiser step ``step`` gets a view intervention (the same answer on every rank)."""
+        return self.schedule.active(step)
+
+    @override
+    def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, batch_idx: int):
+        counter = self._batches_seen
+        self._batches_seen += 1
+        views = views_of(batch, type(self).__name__, VIEW_NAMES)
+        bsz = int(views[VIEW_NAMES[0]].shape[0])
+        active = self.is_active(trainer.global_step)
+        if active and self.mode == "swap" and bsz < 2:
+            if not self._warned_single:
+                rank_zero_warn(
+                    f"ViewSwapCallback: a batch of size {bsz} cannot be swapped (no other sample to take a view "
+                    "from); such batches are left unchanged (warned once)"
+                )
+                self._warned_single = True
+            active = False
+        pl_module.log("train/swap/active", float(active), on_step=True, on_epoch=False, batch_size=bsz)
+        if not active:
+            return
+        device = views[VIEW_NAMES[0]].device
+        gen = torch.Generator(device=device if self.mode == "noise" else "cpu")
+        gen.manual_seed(mix_seed(self.seed, _STREAM_SWAP, trainer.global_rank, counter))
+        weights = {v: (1.0 if v in self.target_views else 0.0) for v in VIEW_NAMES}
+        if self.mode == "swap":
+            new, chosen, _ = swap_views(views, gen, weights, sample_prob=self.sample_prob)
+        else:
+            fill = "black" if self.mode == "dropout" else "noise"
+            new, chosen = dropout_views(views, gen, weights, sample_prob=self.sample_prob, fill=fill)
+        batch["views"] = new
+        frac_third = float((chosen == 0).sum()) / bsz
+        frac_samples = float((chosen >= 0).sum()) / bsz
+        pl_module.log("train/swap/frac_third", frac_third, on_step=True, on_epoch=False, batch_size=bsz)
+        pl_module.log("train/swap/frac_samples", frac_samples, on_step=True, on_epoch=False, batch_size=bsz)
+
+    @override
+    def state_dict(self) -> dict[str, Any]:
+        return {"version": 1, "batches_seen": self._batches_seen, "seed": self.seed, "warned": self._warned_single}
+
+    @override
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._batches_seen = int(state_dict.get("batches_seen", 0))
+        self.seed = int(state_dict.get("seed", self.seed))
+        self._warned_single = bool(state_dict.get("warned", False))
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(prob={self.prob}, mode={self.mode!r}, views={self.views!r})"
+
+
+def at_plus_swap(
+    at_prob: float = 0.75,
+    swap_prob: float | None = None,
+    *,
+    schedule_seed: int = 0,
+    mode: Literal["swap", "dropout", "noise"] = "swap",
+    swap_seed: int = 0,
+    **fast_at_kwargs: Any,
+) -> list[Callback]:
+    """The paper's SFT->AT+Swap callbacks: Fast-AT on ``at_prob`` of the steps, View Swap on the others.
+
+    Both share ``schedule_seed``; AT takes the window ``[0, at_prob)`` and the swap ``[at_prob, at_prob +
+    swap_prob)`` of the per-step uniform number, so no step has both.
+
+    Args:
+        at_prob: fraction of adversarial steps (0.75).
+        swap_prob: fraction of swap steps (default ``1 - at_prob``); ``at_prob + swap_prob <= 1``.
+        schedule_seed: the shared schedule seed.
+        mode: the view intervention (``"dropout"`` gives the paper's AT+Dropout ablation).
+        swap_seed: seed of the swap draws.
+        **fast_at_kwargs: forwarded to :class:`~lightning_vrob.callbacks.fast_at.FastATCallback` (``eps``, ...).
+
+    Example:
+        >>> at, swap = at_plus_swap(0.75)
+        >>> sum(at.is_active(t) for t in range(1000)) + sum(swap.is_active(t) for t in range(1000))
+        1000
+    """
+    validate_prob("at_prob", at_prob)
+    swap_prob = 1.0 - at_prob if swap_prob is None else validate_prob("swap_prob", swap_prob)
+    if at_prob + swap_prob > 1.0 + 1e-12:
+        raise ValueError(f"swap_prob: at_prob + swap_prob must be <= 1, got at_prob={at_prob}, swap_prob={swap_prob}")
+    at = FastATCallback(prob=at_prob, schedule_seed=schedule_seed, schedule_offset=0.0, **fast_at_kwargs)
+    swap = ViewSwapCallback(
+        prob=swap_prob, mode=mode, seed=swap_seed, schedule_seed=schedule_seed, schedule_offset=at_prob
+    )
+    return [at, swap]

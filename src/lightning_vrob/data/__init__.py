@@ -1,0 +1,74 @@
+"""Datasets and data modules: LIBERO/robomimic HDF5 and LeRobot demos as batch-contract dicts.
+
+- :class:`MultiViewChunkDataset`: one item per timestep (two upright views, instruction, normalised action
+  chunk, proprio) over HDF5 files and LeRobot v3.0/v2.x datasets.
+- :class:`MultiViewDataModule`: episode-level train/val split, loaders, statistics in checkpoints.
+- :class:`ActionStats`: normalisation statistics (``bounds_q99``, ``bounds``, ``mean_std``, ``none``).
+- :mod:`~lightning_vrob.data.synthetic`: writers of small, structurally real LIBERO HDF5 / LeRobot datasets.
+"""
+
+from typing import Any
+
+from lightning_vrob.data.datamodule import MultiViewDataModule, collate_batch, split_episodes
+from lightning_vrob.data.dataset import (
+    LIBERO_PROPRIO_KEYS,
+    LIBERO_VIEW_KEYS,
+    DataFormatError,
+    EpisodeInfo,
+    EpisodeSource,
+    HDF5Source,
+    MissingKeyError,
+    MultiViewChunkDataset,
+    instruction_from_filename,
+    libero_instruction,
+    open_sources,
+)
+from lightning_vrob.data.lerobot import LEROBOT_PROPRIO_KEYS, LEROBOT_VIEW_KEYS, LeRobotSource, VideoFrameReader
+from lightning_vrob.data.stats import NORM_MODES, ActionStats, NormMode
+
+_SYNTHETIC = (
+    "index_colour",
+    "task_instruction",
+    "write_synthetic_lerobot_v3",
+    "write_synthetic_libero_hdf5",
+    "write_synthetic_libero_suite",
+)
+
+
+def __getattr__(name: str) -> Any:
+    # the synthetic writers load lazily, so `python -m lightning_vrob.data.synthetic` runs cleanly
+    if name in _SYNTHETIC:
+        from lightning_vrob.data import synthetic
+
+        return getattr(synthetic, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+__all__ = [
+    "LEROBOT_PROPRIO_KEYS",
+    "LEROBOT_VIEW_KEYS",
+    "LIBERO_PROPRIO_KEYS",
+    "LIBERO_VIEW_KEYS",
+    "NORM_MODES",
+    "ActionStats",
+    "DataFormatError",
+    "EpisodeInfo",
+    "EpisodeSource",
+    "HDF5Source",
+    "LeRobotSource",
+    "MissingKeyError",
+    "MultiViewChunkDataset",
+    "MultiViewDataModule",
+    "NormMode",
+    "VideoFrameReader",
+    "collate_batch",
+    "index_colour",
+    "instruction_from_filename",
+    "libero_instruction",
+    "open_sources",
+    "split_episodes",
+    "task_instruction",
+    "write_synthetic_lerobot_v3",
+    "write_synthetic_libero_hdf5",
+    "write_synthetic_libero_suite",
+]

@@ -1,0 +1,107 @@
+"""Headless MuJoCo rendering set-up shared by the simulator adapters.
+
+Three things live here because every process that renders needs them, in this order:
+
+1. :func:`ensure_gl_backend` picks the OpenGL platform *before* ``mujoco``/``robosuite`` are imported
+   (robosuite reads ``MUJOCO_GL`` at import time and forces ``egl`` when it is unset). EGL is preferred
+   (Mesa llvmpipe on a CPU machine, the GPU driver where there is one); OSMesa is the fallback when
+   ``libEGL`` is not installed. An explicit ``MUJOCO_GL`` is never overridden.
+2. :func:`configure_fast_rendering` turns multi-sample anti-aliasing off (``offsamples=0``) and planar
+   reflections off on a robosuite render context; on the LIBERO scenes that rendered 1.6-2.4x faster.
+3. :func:`make_current` makes a context current before every render. A robosuite render context that is
+   garbage-collected calls ``eglReleaseThread()``, which silently detaches *another* env's context in the
+   same thread; renders then return the previous frame in ~0.1 ms. Making the context current first
+   (about 10 us) removes that failure mode regardless of when old envs are collected.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import gc
+import os
+import sys
+from typing import Any
+
+_GL_PLATFORMS = ("egl", "osmesa", "glx")
+
+
+def ensure_gl_backend() -> str:
+    """Choose the headless OpenGL platform if the user did not, and return it.
+
+    Sets ``MUJOCO_GL`` (and the matching ``PYOPENGL_PLATFORM``) when unset: ``egl`` when ``libEGL`` can be
+    found, else ``osmesa`` when ``libOSMesa`` can, else ``egl`` (the error then comes from the first render
+    and names the missing library). Must run before ``robosuite`` is first imported to take effect.
+
+    Returns:
+        The value of ``MUJOCO_GL`` now in effect.
+
+    Raises:
+        RuntimeError: ``MUJOCO_GL`` was changed after ``robosuite`` had already been imported with another value.
+    """
+    current = os.environ.get("MUJOCO_GL", "").strip().lower()
+    if not current:
+        if ctypes.util.find_library("EGL"):
+            current = "egl"
+        elif ctypes.util.find_library("OSMesa"):
+            current = "osmesa"
+        else:
+            current = "egl"
+        os.environ["MUJOCO_GL"] = current
+    if current in ("egl", "osmesa") and not os.environ.get("PYOPENGL_PLATFORM"):
+        os.environ["PYOPENGL_PLATFORM"] = current
+    binding = sys.modules.get("robosuite.utils.binding_utils")
+    if binding is not None:
+        used = getattr(binding, "_MUJOCO_GL", current)
+        if used and used != current:
+            raise RuntimeError(
+                f"MUJOCO_GL={current!r} but robosuite was already imported with MUJOCO_GL={used!r}; set MUJOCO_GL "
+                "before the first robosuite/libero import"
+            )
+    return current
+
+
+def configure_fast_rendering(render_context: Any, *, msaa: bool = False, reflections: bool = False) -> None:
+    """Switch MSAA and reflections on a robosuite ``MjRenderContext`` (in place).
+
+    Args:
+        render_context: ``sim._render_context_offscreen`` of a robosuite ``MjSim``.
+        msaa: keep 4x multi-sample anti-aliasing (robosuite's default). False sets ``offsamples=0`` and rebuilds
+            the MuJoCo render context so the new buffer takes effect.
+        reflections: keep planar reflections.
+    """
+    import mujoco
+
+    make_current(render_context)
+    model = render_context.model
+    want = 4 if msaa else 0
+    if int(model.vis.quality.offsamples) != want:
+        model.vis.quality.offsamples = want
+        render_context.con.free()
+        render_context._set_mujoco_context_and_buffers()
+    render_context.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 1 if reflections else 0
+
+
+def make_current(render_context: Any) -> None:
+    """Make the OpenGL context of a robosuite render context current in this thread."""
+    gl_ctx = getattr(render_context, "gl_ctx", None)
+    if gl_ctx is not None:
+        gl_ctx.make_current()
+
+
+def free_render_context(sim: Any) -> None:
+    """Free a robosuite ``MjSim``'s offscreen render context now (not whenever the GC runs).
+
+    The dying context is made current first, so that the GL objects MuJoCo deletes are its own and not those
+    of whichever env's context happened to be current. Deterministic freeing plus :func:`make_current` before
+    each render is what keeps a later env's frames fresh (see the module docstring).
+    """
+    rc = getattr(sim, "_render_context_offscreen", None)
+    if rc is None:
+        return
+    try:
+        make_current(rc)
+    except Exception:  # noqa: BLE001 - best effort: the context may already be gone
+        pass
+    sim._render_context_offscreen = None
+    del rc
+    gc.collect()

@@ -1,0 +1,625 @@
+"""A scripted pick-and-place expert for LIBERO tasks, from privileged simulator state.
+
+The expert reads the task's BDDL goal (``(In obj region)`` / ``(On obj target)`` conjunctions), the object
+poses and the collision geometry from the simulator, and drives the OSC_POSE controller through waypoints:
+
+1. *approach*: above the grasp point at a safe height, gripper open, wrist yawed so the fingers (which close
+   along the end effector's y axis) close across the object's narrowest horizontal extent;
+2. *descend*, *close* (10 steps), *lift*; if the object did not rise with the hand it re-grasps (3 tries);
+3. *carry* above the target (higher than everything in between), *lower* until the held object's bottom is
+   just above the target's top, *release*, *retreat*; then the next goal term, then wait for the env's success.
+
+Objects narrower than the gripper (cans, boxes, bottles) are grasped at their centre; wider ones (bowls, plates)
+at the rim nearest the robot, fingers across the wall. Goals that need articulation (open/close drawers, turn
+knobs, put something inside a closed cabinet or microwave) raise :class:`UnsupportedTaskError`.
+
+Actions are the env's 7-d OSC_POSE deltas in [-1, 1]: the position error / 5 cm and the orientation error /
+0.5 rad (world frame), speed-limited, gripper -1 open / +1 close. Physics is deterministic, so the action list
+of a successful episode replays to the same success (this is what the rollout tests use).
+
+Example::
+
+    from lightning_vrob.sim import make_env
+    from lightning_vrob.sim.expert import run_expert
+
+    env = make_env("libero_object", 0, render=False)
+    ep = run_expert(env, init_state=0)
+    print(ep.success, ep.steps)
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from lightning_vrob.sim.envs import WAIT_ACTION, SimEnv
+
+_POS_SCALE = 0.05  # metres per unit action (OSC_POSE output_max)
+_ROT_SCALE = 0.5  # radians per unit action
+_MAX_GRIPPER_WIDTH = 0.072  # objects wider than this are grasped at the rim
+_R_DOWN = np.diag([1.0, -1.0, -1.0])  # end effector pointing down, x forward
+
+
+class UnsupportedTaskError(ValueError):
+    """The task's goal needs a skill the scripted expert does not have (articulation, pushing, ...)."""
+
+
+@dataclass(frozen=True)
+class PickPlace:
+    """One goal term: put ``obj`` in/on ``target``.
+
+    Attributes:
+        obj: object name (a key of the env's ``objects_dict``).
+        target: object name or site (region) name.
+        relation: ``"in"`` or ``"on"``.
+    """
+
+    obj: str
+    target: str
+    relation: str
+
+
+@dataclass
+class ExpertEpisode:
+    """One expert episode (recorded from after the wait steps).
+
+    Attributes:
+        success: the env's success check passed within the step limit.
+        steps: policy steps taken.
+        actions: (N, 7) float64 actions.
+        states: (N, D) flattened MuJoCo states *before* each action (LIBERO's ``states``).
+        ee_states: (N, 6) ee position + axis-angle before each action.
+        gripper_states: (N, 2) finger joint positions.
+        joint_states: (N, 7) arm joint positions.
+        robot_states: (N, 9) gripper qpos + ee pos + ee quat (LIBERO's ``robot_states``).
+        init_state: the flattened init state the episode started from.
+        final_state: the state after the last action.
+        error: why the expert gave up ("" when it did not).
+    """
+
+    success: bool
+    steps: int
+    actions: np.ndarray
+    states: np.ndarray
+    ee_states: np.ndarray
+    gripper_states: np.ndarray
+    joint_states: np.ndarray
+    robot_states: np.ndarray
+    init_state: np.ndarray
+    final_state: np.ndarray
+    error: str = ""
+
+
+# ---------------------------------------------------------------------------------------------------- geometry
+def _quat_xyzw_to_mat(q: np.ndarray) -> np.ndarray:
+    x, y, z, w = (float(v) for v in q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _rot_to_axis_angle(r: np.ndarray) -> np.ndarray:
+    cos = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    angle = math.acos(cos)
+    if angle < 1e-7:
+        return np.zeros(3)
+    if math.pi - angle < 1e-4:  # near 180 degrees: axis from the diagonal
+        axis = np.sqrt(np.maximum((np.diag(r) + 1.0) / 2.0, 0.0))
+        axis[1] = math.copysign(axis[1], r[0, 1] + r[1, 0]) if axis[0] > 1e-6 else axis[1]
+        axis[2] = math.copysign(axis[2], r[0, 2] + r[2, 0]) if axis[0] > 1e-6 else axis[2]
+        return axis / max(np.linalg.norm(axis), 1e-9) * angle
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / (2.0 * math.sin(angle))
+    return axis * angle
+
+
+def _rz(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def _subtree_bodies(model: Any, root: int) -> set[int]:
+    out = {root}
+    for b in range(root + 1, model.nbody):
+        p = int(model.body_parentid[b])
+        if p in out:
+            out.add(b)
+    return out
+
+
+@dataclass
+class _Shape:
+    """World-frame collision geometry of one body subtree: corner points and their bounds."""
+
+    points: np.ndarray  # (K, 3)
+
+    @property
+    def lo(self) -> np.ndarray:
+        return self.points.min(0)
+
+    @property
+    def hi(self) -> np.ndarray:
+        return self.points.max(0)
+
+    @property
+    def center_xy(self) -> np.ndarray:
+        return (self.lo[:2] + self.hi[:2]) / 2.0
+
+    def narrowest(self) -> tuple[float, float, np.ndarray]:
+        """(width along the narrowest horizontal direction, its angle, centre xy of that oriented box)."""
+        xy = self.points[:, :2]
+        best = (math.inf, 0.0, self.center_xy)
+        for deg in range(0, 180, 3):
+            phi = math.radians(deg)
+            u = np.array([math.cos(phi), math.sin(phi)])
+            v = np.array([-u[1], u[0]])
+            pu, pv = xy @ u, xy @ v
+            width = float(pu.max() - pu.min())
+            if width < best[0] - 1e-6:
+                center = u * (pu.max() + pu.min()) / 2 + v * (pv.max() + pv.min()) / 2
+                best = (width, phi, center)
+        return best
+
+
+def _body_shape(sim: Any, body_name: str) -> _Shape:
+    model, data = sim.model._model, sim.data._data
+    import mujoco
+
+    root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body_name)
+    if root < 0:
+        raise KeyError(f"body {body_name!r} not in the model")
+    bodies = _subtree_bodies(model, root)
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
+    pts = []
+    for g in range(model.ngeom):
+        if int(model.geom_bodyid[g]) not in bodies:
+            continue
+        if not (model.geom_contype[g] or model.geom_conaffinity[g]):
+            continue
+        aabb = model.geom_aabb[g]
+        local = aabb[:3] + signs * aabb[3:]
+        pts.append(data.geom_xpos[g] + local @ data.geom_xmat[g].reshape(3, 3).T)
+    if not pts:  # no collision geoms: fall back to the body position
+        pts.append(data.xpos[root][None, :])
+    return _Shape(np.concatenate(pts, axis=0))
+
+
+# ---------------------------------------------------------------------------------------------------- planning
+_ARTICULATED_HINTS = ("cabinet_1_top_region", "cabinet_1_middle_region", "cabinet_1_bottom_region", "microwave")
+
+
+def plan_pick_place(env: SimEnv) -> list[PickPlace]:
+    """The goal terms of a LIBERO task as pick-and-place steps.
+
+    Raises:
+        UnsupportedTaskError: a goal term is not ``in``/``on``, or its target is inside an articulated fixture.
+    """
+    inner = env.raw_env
+    goal = getattr(inner, "parsed_problem", {}).get("goal_state")
+    if not goal:
+        raise UnsupportedTaskError(f"{env.info.name}: no BDDL goal to plan from")
+    steps = []
+    for term in goal:
+        pred = str(term[0]).lower()
+        if pred not in ("in", "on") or len(term) != 3:
+            raise UnsupportedTaskError(f"{env.info.name}: goal term {term} needs a skill the expert lacks")
+        obj, target = str(term[1]), str(term[2])
+        if obj not in inner.objects_dict:
+            raise UnsupportedTaskError(f"{env.info.name}: goal object {obj!r} is a fixture, it cannot be picked")
+        if any(h in target for h in _ARTICULATED_HINTS):
+            raise UnsupportedTaskError(f"{env.info.name}: target {target!r} is inside an articulated fixture")
+        steps.append(PickPlace(obj, target, pred))
+    return steps
+
+
+# ---------------------------------------------------------------------------------------------------- expert
+@dataclass
+class _Grasp:
+    point: np.ndarray  # world xyz for the end effector
+    yaw: float
+    approach_z: float
+    close_dir: float
+
+
+@dataclass
+class WaypointExpert:
+    """Closed-loop scripted expert; call :meth:`act` once per env step after ``env.reset``.
+
+    Args:
+        env: the adapter (privileged access to ``env.sim`` and ``env.raw_env``).
+        max_regrasps: grasp attempts per object before giving up.
+        speed: largest end-effector goal offset per step, in units of 5 cm.
+
+    Attributes:
+        error: set when the expert gives up (it then only sends no-op actions).
+    """
+
+    env: SimEnv
+    max_regrasps: int = 3
+    speed: float = 1.0
+    error: str = ""
+    _plan: list[PickPlace] = field(default_factory=list)
+    _idx: int = 0
+    _phase: str = "approach"
+    _count: int = 0
+    _tries: int = 0
+    _grasp: _Grasp | None = None
+    _obj_z0: float = 0.0
+    _offset: np.ndarray | None = None
+    _carry_z: float = 0.0
+    _release_z: float = 0.0
+    _target_xy: np.ndarray | None = None
+    _yaw: float = 0.0
+    _retreat_z: float = 0.0
+    _failed_dirs: list[float] = field(default_factory=list)
+    _z_hist: list[float] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.env, SimEnv):
+            raise TypeError(f"env: expected a SimEnv, got {type(self.env).__name__}")
+        self._plan = plan_pick_place(self.env)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start over at the first goal term (call after ``env.reset``)."""
+        self._idx, self._phase, self._count, self._tries = 0, "approach", 0, 0
+        self._grasp, self._offset, self.error = None, None, ""
+        self._failed_dirs, self._z_hist = [], []
+
+    @property
+    def finished(self) -> bool:
+        """All goal terms executed (the env may still need a few steps to report success)."""
+        return self._idx >= len(self._plan)
+
+    # ------------------------------------------------------------ scene queries
+    def _obj_body(self, name: str) -> str:
+        inner = self.env.raw_env
+        obj = inner.objects_dict.get(name) or inner.fixtures_dict.get(name)
+        return obj.root_body
+
+    def _shape(self, name: str) -> _Shape:
+        return _body_shape(self.env.sim, self._obj_body(name))
+
+    def _obj_pos(self, name: str) -> np.ndarray:
+        inner = self.env.raw_env
+        return np.array(inner.sim.data.body_xpos[inner.obj_body_id[name]])
+
+    def _robot_base_xy(self) -> np.ndarray:
+        import mujoco
+
+        m = self.env.sim.model._model
+        bid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "robot0_base")
+        return np.array(self.env.sim.data._data.xpos[max(bid, 0)][:2])
+
+    def _target_geometry(self, step: PickPlace) -> tuple[np.ndarray, float]:
+        """(target xy for the object's centre, the height the object's bottom must clear)."""
+        inner = self.env.raw_env
+        if step.target in inner.objects_dict or step.target in inner.fixtures_dict:
+            shape = self._shape(step.target)
+            return self._obj_pos(step.target)[:2].copy(), float(shape.hi[2])
+        sites = getattr(inner, "object_sites_dict", {})
+        if step.target not in sites:
+            raise UnsupportedTaskError(f"{self.env.info.name}: unknown target {step.target!r}")
+        data, model = inner.sim.data, inner.sim.model
+        sid = model.site_name2id(step.target)
+        pos = np.array(data.site_xpos[sid])
+        site = sites[step.target]
+        parent = getattr(site, "parent_name", None)
+        if parent and (parent in inner.objects_dict or parent in inner.fixtures_dict):
+            top = float(self._shape(parent).hi[2])
+            if step.relation == "on":
+                # regions on top of a fixture (cabinet top, stove burner): rest on the fixture's top near the site
+                top = max(float(pos[2]), top if "top" in step.target or "cook" in step.target else float(pos[2]))
+        else:
+            top = float(pos[2])
+        return pos[:2], top
+
+    def _scene_top(self, exclude: str) -> float:
+        inner = self.env.raw_env
+        top = 0.0
+        for name in list(inner.objects_dict) + list(inner.fixtures_dict):
+            if name == exclude:
+                continue
+            try:
+                hi = self._shape(name).hi[2]
+            except KeyError:
+                continue
+            if hi < 1.5:  # skip walls / tall room fixtures far above the workspace
+                top = max(top, float(hi))
+        return top
+
+    def _neighbour_points(self, name: str) -> np.ndarray:
+        inner = self.env.raw_env
+        pts = []
+        for other in list(inner.objects_dict) + list(inner.fixtures_dict):
+            if other == name:
+                continue
+            try:
+                pts.append(self._shape(other).points)
+            except KeyError:
+                continue
+        return np.concatenate(pts, axis=0) if pts else np.zeros((0, 3))
+
+    @staticmethod
+    def _clearance(points: np.ndarray, center: np.ndarray, close_dir: float, grasp_z: float) -> float:
+        """Signed clearance between neighbours' points and the fingers' and hand's footprints (m)."""
+        if len(points) == 0:
+            return 1.0
+        u = np.array([math.cos(close_dir), math.sin(close_dir)])
+        v = np.array([-u[1], u[0]])
+        d = points[:, :2] - center
+        du, dv = np.abs(d @ u), np.abs(d @ v)
+        best = 1.0
+        for hu, hv, z_min in ((0.055, 0.015, grasp_z - 0.015), (0.11, 0.035, grasp_z + 0.045)):
+            sel = points[:, 2] > z_min
+            if sel.any():
+                best = min(best, float(np.min(np.maximum(du[sel] - hu, dv[sel] - hv))))
+        return best
+
+    def _plan_grasp(self, name: str, avoid: tuple[float, ...] = ()) -> _Grasp:
+        """Grasp point and yaw: the feasible closing direction with the most room around the hand."""
+        shape = self._shape(name)
+        lo, hi = shape.lo, shape.hi
+        height = float(hi[2] - lo[2])
+        neighbours = self._neighbour_points(name)
+        width, _, _ = shape.narrowest()
+        candidates: list[tuple[float, float, np.ndarray, float]] = []  # (score, close_dir, point_xy, z)
+        if width <= _MAX_GRIPPER_WIDTH:
+            z = max(float(hi[2]) - min(0.03, 0.45 * height), float(lo[2]) + 0.008)
+            xy = shape.points[:, :2]
+            for deg in range(0, 180, 10):
+                phi = math.radians(deg)
+                u = np.array([math.cos(phi), math.sin(phi)])
+                v = np.array([-u[1], u[0]])
+                pu, pv = xy @ u, xy @ v
+                w = float(pu.max() - pu.min())
+                if w > _MAX_GRIPPER_WIDTH:
+                    continue
+                center = u * (pu.max() + pu.min()) / 2 + v * (pv.max() + pv.min()) / 2
+                score = min(self._clearance(neighbours, center, phi, z), 0.03) - 0.2 * max(w - width, 0.0)
+                candidates.append((score, phi, center, z))
+        else:  # rim grasp, fingers across the wall; prefer the side facing the robot
+            c = shape.center_xy
+            base = self._robot_base_xy() - c
+            base_angle = math.atan2(base[1], base[0])
+            radius = float(np.max(np.linalg.norm(shape.points[:, :2] - c, axis=1))) * 0.72
+            z = float(hi[2]) - 0.012
+            for k in range(-3, 4):
+                ang = base_angle + k * math.radians(30)
+                d = np.array([math.cos(ang), math.sin(ang)])
+                point = c + d * max(radius - 0.012, 0.0)
+                score = min(self._clearance(neighbours, point, ang, z), 0.03) - 0.002 * abs(k)
+                candidates.append((score, ang, point, z))
+        if not candidates:
+            raise UnsupportedTaskError(f"{self.env.info.name}: no feasible grasp for {name!r}")
+        for a in avoid:  # directions that already failed
+            candidates = [
+                (sc - (0.05 if abs(_wrap(2 * (phi - a))) < math.radians(25) else 0.0), phi, p, z)
+                for sc, phi, p, z in candidates
+            ]
+        score, close_dir, point_xy, z = max(candidates, key=lambda c: c[0])
+        yaw = _wrap(close_dir + math.pi / 2)
+        if yaw > math.pi / 2:
+            yaw -= math.pi
+        elif yaw <= -math.pi / 2:
+            yaw += math.pi
+        return _Grasp(np.array([point_xy[0], point_xy[1], z]), yaw, float(hi[2]) + 0.07, close_dir)
+
+    # ------------------------------------------------------------ control
+    def _servo(self, obs: dict[str, Any], target: np.ndarray, yaw: float, grip: float, speed: float | None = None) -> np.ndarray:
+        pos = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+        rot = _quat_xyzw_to_mat(obs["robot0_eef_quat"])
+        dpos = (np.asarray(target) - pos) / _POS_SCALE
+        limit = self.speed if speed is None else speed
+        n = float(np.linalg.norm(dpos))
+        if n > limit:
+            dpos *= limit / n
+        r_err = (_rz(yaw) @ _R_DOWN) @ rot.T
+        drot = np.clip(_rot_to_axis_angle(r_err) / _ROT_SCALE, -1.0, 1.0)
+        return np.concatenate([dpos, drot, [grip]])
+
+    @staticmethod
+    def _dist(obs: dict[str, Any], target: np.ndarray) -> float:
+        return float(np.linalg.norm(np.asarray(obs["robot0_eef_pos"]) - target))
+
+    def _yaw_err(self, obs: dict[str, Any], yaw: float) -> float:
+        rot = _quat_xyzw_to_mat(obs["robot0_eef_quat"])
+        return float(np.linalg.norm(_rot_to_axis_angle((_rz(yaw) @ _R_DOWN) @ rot.T)))
+
+    def act(self, obs: dict[str, Any]) -> np.ndarray:
+        """The next action (7,) for the current robosuite observation dict."""
+        if self.error or self.finished:
+            return WAIT_ACTION.copy()
+        step = self._plan[self._idx]
+        pos = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+        self._count += 1
+        ph = self._phase
+        if ph == "approach":
+            if self._grasp is None:
+                self._grasp = self._plan_grasp(step.obj, tuple(self._failed_dirs))
+                self._obj_z0 = float(self._obj_pos(step.obj)[2])
+                self._count = 0
+            g = self._grasp
+            above = np.array([g.point[0], g.point[1], max(g.approach_z, pos[2] if self._count < 3 else g.approach_z)])
+            above[2] = g.approach_z
+            if self._dist(obs, above) < 0.015 and self._yaw_err(obs, g.yaw) < 0.08:
+                return self._goto("descend", obs, g.point, g.yaw, -1.0)
+            if self._count > 80:
+                return self._fail("could not reach the approach pose")
+            # rise first when low, so the hand does not sweep through objects
+            tgt = above if pos[2] > g.approach_z - 0.03 else np.array([pos[0], pos[1], g.approach_z])
+            return self._servo(obs, tgt, g.yaw, -1.0)
+        if ph == "descend":
+            g = self._grasp
+            self._z_hist.append(float(pos[2]))
+            stalled = len(self._z_hist) > 8 and self._z_hist[-9] - self._z_hist[-1] < 0.002
+            if self._dist(obs, g.point) < 0.008 or (stalled and pos[2] - g.point[2] < 0.015):
+                return self._goto("close", obs, g.point, g.yaw, 1.0)
+            if stalled or self._count > 60:
+                return self._regrasp(obs, f"blocked {pos[2] - g.point[2]:.3f} m above the grasp point")
+            return self._servo(obs, g.point, g.yaw, -1.0, speed=0.6)
+        if ph == "close":
+            g = self._grasp
+            if self._count >= 10:
+                return self._goto("lift", obs, g.point, g.yaw, 1.0)
+            return self._servo(obs, g.point, g.yaw, 1.0)
+        if ph == "lift":
+            g = self._grasp
+            if self._count == 1:
+                self._target_xy, bottom_clear = self._target_geometry(step)
+                obj = self._shape(step.obj)
+                rel_bottom = float(obj.lo[2]) - float(pos[2])
+                clear = max(self._scene_top(step.obj), bottom_clear) + 0.04
+                self._carry_z = max(clear - rel_bottom, g.approach_z)
+            lift_to = np.array([g.point[0], g.point[1], self._carry_z])
+            risen = float(self._obj_pos(step.obj)[2]) - self._obj_z0
+            if self._count > 6 and pos[2] - g.point[2] > 0.05 and risen < 0.02:
+                return self._regrasp(obs, "object did not rise with the gripper")
+            if self._dist(obs, lift_to) < 0.02:
+                obj_pos = self._obj_pos(step.obj)
+                self._offset = obj_pos[:2] - pos[:2]
+                obj = self._shape(step.obj)
+                rel_bottom = float(obj.lo[2]) - float(pos[2])
+                _, target_top = self._target_geometry(step)
+                self._release_z = target_top + 0.015 - rel_bottom
+                return self._goto("carry", obs, lift_to, g.yaw, 1.0)
+            if self._count > 80:
+                return self._regrasp(obs, "lift timed out")
+            return self._servo(obs, lift_to, g.yaw, 1.0)
+        if ph == "carry":
+            g = self._grasp
+            tgt_xy = self._target_xy - self._offset
+            tgt = np.array([tgt_xy[0], tgt_xy[1], self._carry_z])
+            if float(self._obj_pos(step.obj)[2]) - self._obj_z0 < 0.01:
+                return self._regrasp(obs, "object dropped while carrying")
+            if self._dist(obs, tgt) < 0.015:
+                return self._goto("lower", obs, tgt, g.yaw, 1.0)
+            if self._count > 120:
+                return self._fail("carry timed out")
+            return self._servo(obs, tgt, g.yaw, 1.0)
+        if ph == "lower":
+            g = self._grasp
+            tgt_xy = self._target_xy - self._offset
+            tgt = np.array([tgt_xy[0], tgt_xy[1], min(self._release_z, self._carry_z)])
+            if self._dist(obs, tgt) < 0.012 or self._count > 60:
+                return self._goto("release", obs, tgt, g.yaw, -1.0)
+            return self._servo(obs, tgt, g.yaw, 1.0, speed=0.6)
+        if ph == "release":
+            g = self._grasp
+            if self._count >= 8:
+                return self._goto("retreat", obs, pos, g.yaw, -1.0)
+            return self._servo(obs, pos, g.yaw, -1.0, speed=0.0)
+        if ph == "retreat":
+            g = self._grasp
+            up = np.array([pos[0], pos[1], max(self._carry_z, pos[2])])
+            if self._count == 1:
+                self._retreat_z = float(pos[2]) + 0.08
+            up[2] = self._retreat_z
+            if pos[2] >= self._retreat_z - 0.02 or self._count > 25:
+                self._idx += 1
+                self._phase, self._count, self._tries, self._grasp = "approach", 0, 0, None
+                self._failed_dirs = []
+                return self._servo(obs, up, g.yaw, -1.0)
+            return self._servo(obs, up, g.yaw, -1.0)
+        raise RuntimeError(f"unknown expert phase {ph!r}")
+
+    def _goto(self, phase: str, obs: dict[str, Any], target: np.ndarray, yaw: float, grip: float) -> np.ndarray:
+        self._phase, self._count = phase, 0
+        self._z_hist = []
+        return self._servo(obs, target, yaw, grip)
+
+    def _regrasp(self, obs: dict[str, Any], why: str) -> np.ndarray:
+        self._tries += 1
+        if self._tries >= self.max_regrasps:
+            return self._fail(f"{why} ({self._tries} tries)")
+        pos = np.asarray(obs["robot0_eef_pos"])
+        yaw = self._grasp.yaw if self._grasp is not None else 0.0
+        if self._grasp is not None:
+            self._failed_dirs.append(self._grasp.close_dir)
+        self._phase, self._count, self._grasp = "approach", 0, None
+        return self._servo(obs, pos, yaw, -1.0, speed=0.0)
+
+    def _fail(self, why: str) -> np.ndarray:
+        self.error = f"{self._plan[self._idx].obj}: {why}" if not self.finished else why
+        return WAIT_ACTION.copy()
+
+
+def run_expert(
+    env: SimEnv,
+    init_state: int | np.ndarray,
+    *,
+    seed: int = 0,
+    max_steps: int | None = None,
+    on_step: Callable[[SimEnv, int], None] | None = None,
+    settle_steps: int = 0,
+) -> ExpertEpisode:
+    """Run the expert for one episode (no rendering unless ``on_step`` renders).
+
+    The episode follows the evaluation protocol: ``env.reset(init_state)`` (with its 10 no-op wait steps), then
+    expert actions until the env reports success or ``max_steps`` (default the suite's limit). Recording starts
+    after the wait steps, like LIBERO's demos.
+
+    Args:
+        env: the adapter.
+        init_state: init state index or flattened state.
+        seed: reset seed.
+        max_steps: step limit (default ``env.max_steps``).
+        on_step: called as ``on_step(env, t)`` before action ``t`` (e.g. to render).
+        settle_steps: extra steps after success, recorded (0 = stop at the first success, like the evaluation).
+
+    Returns:
+        The :class:`ExpertEpisode`.
+    """
+    obs = env.reset(init_state, seed=seed)
+    init = env.get_state()
+    expert = WaypointExpert(env)
+    limit = env.max_steps if max_steps is None else int(max_steps)
+    actions, states, ee, grip, joints, robot = [], [], [], [], [], []
+    success = False
+    extra = 0
+    for t in range(limit):
+        if on_step is not None:
+            on_step(env, t)
+        states.append(env.get_state())
+        p = env.proprio(obs)
+        ee.append(p[:6].astype(np.float64))
+        grip.append(np.asarray(obs["robot0_gripper_qpos"], dtype=np.float64))
+        joints.append(np.asarray(obs["robot0_joint_pos"], dtype=np.float64))
+        robot.append(
+            np.concatenate([obs["robot0_gripper_qpos"], obs["robot0_eef_pos"], obs["robot0_eef_quat"]]).astype(np.float64)
+        )
+        action = expert.act(obs)
+        actions.append(action)
+        obs, ok = env.step(action)
+        success = success or ok
+        if success:
+            extra += 1
+            if extra > settle_steps:
+                break
+        if expert.error and not success:
+            break
+    stack = lambda xs, d: np.stack(xs) if xs else np.zeros((0, d))  # noqa: E731
+    return ExpertEpisode(
+        success=bool(success),
+        steps=len(actions),
+        actions=stack(actions, 7),
+        states=stack(states, init.size),
+        ee_states=stack(ee, 6),
+        gripper_states=stack(grip, 2),
+        joint_states=stack(joints, 7),
+        robot_states=stack(robot, 9),
+        init_state=init,
+        final_state=env.get_state(),
+        error="" if success else (expert.error or f"no success within {limit} steps"),
+    )

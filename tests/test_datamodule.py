@@ -1,0 +1,141 @@
+"""MultiViewDataModule: episode split, loaders with 0 and 2 workers, statistics in checkpoints."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning.pytorch as pl
+import pytest
+import torch
+from torch import nn
+
+from lightning_vrob.batch import validate_batch
+from lightning_vrob.data import (
+    ActionStats,
+    MultiViewDataModule,
+    split_episodes,
+    write_synthetic_lerobot_v3,
+    write_synthetic_libero_suite,
+)
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("dm_suite")
+    write_synthetic_libero_suite(d, num_tasks=3, num_demos=4, length=10, image_size=16, length_jitter=2)
+    return d
+
+
+def test_split_is_by_episode_deterministic_and_stratified(suite: Path) -> None:
+    dm = MultiViewDataModule(suite, batch_size=4, val_fraction=0.25, split_seed=3)
+    dm.setup("fit")
+    train, val = dm.train_dataset.episode_ids, dm.val_dataset.episode_ids
+    assert len(val) == 3 and not set(train) & set(val) and sorted(train + val) == list(range(12))
+    assert len({dm.dataset.all_episodes[g].task for g in val}) == 3  # one episode per task
+    again = MultiViewDataModule(suite, val_fraction=0.25, split_seed=3)
+    again.setup()
+    assert again.val_dataset.episode_ids == val
+    frames = {dm.val_dataset.locate(i)[0] for i in range(len(dm.val_dataset))}
+    assert frames == set(val)
+    assert dm.train_dataset.action_stats is dm.val_dataset.action_stats  # stats over the whole dataset
+    assert split_episodes(dm.dataset.all_episodes, 0.0) == (list(range(12)), [])
+    none = MultiViewDataModule(suite, val_fraction=0.0)
+    none.setup()
+    assert none.val_dataloader() == []
+
+
+@pytest.mark.parametrize("num_workers", [0, 2])
+def test_loaders_yield_contract_batches(suite: Path, num_workers: int) -> None:
+    dm = MultiViewDataModule(suite, batch_size=5, num_workers=num_workers, chunk_len=6, image_size=12, val_fraction=0.2)
+    dm.setup("fit")
+    seen = 0
+    for batch in dm.train_dataloader():
+        b = validate_batch(batch, chunk_len=6, action_dim=7, proprio_dim=8)
+        assert batch["views"]["third"].shape[-2:] == (12, 12)
+        seen += b
+    assert seen == len(dm.train_dataset)
+    val = next(iter(dm.val_dataloader()))
+    validate_batch(val, chunk_len=6, action_dim=7, proprio_dim=8)
+    [probe] = dm.probe_batches(6, draws=1, seed=0)
+    validate_batch(probe, chunk_len=6, action_dim=7, proprio_dim=8)
+
+
+def test_lerobot_videos_with_two_workers(tmp_path: Path) -> None:
+    root = write_synthetic_lerobot_v3(tmp_path / "lr", num_episodes=3, length=8, image_size=16, episodes_per_file=2)
+    dm = MultiViewDataModule(root, batch_size=4, num_workers=2, val_fraction=0.34)
+    dm.setup("fit")
+    batches = list(dm.train_dataloader())
+    assert sum(len(b["instruction"]) for b in batches) == len(dm.train_dataset)
+    for b in batches:
+        validate_batch(b, chunk_len=8, action_dim=7, proprio_dim=8)
+
+
+def test_arguments_are_validated(suite: Path) -> None:
+    with pytest.raises(ValueError, match="batch_size"):
+        MultiViewDataModule(suite, batch_size=0)
+    with pytest.raises(ValueError, match="num_workers"):
+        MultiViewDataModule(suite, num_workers=-1)
+    with pytest.raises(ValueError, match="val_fraction"):
+        MultiViewDataModule(suite, val_fraction=1.0)
+    with pytest.raises(ValueError, match="normalization"):
+        MultiViewDataModule(suite, normalization="q99")
+    with pytest.raises(RuntimeError, match="call setup"):
+        _ = MultiViewDataModule(suite).action_stats
+
+
+class _TinyPolicy(pl.LightningModule):
+    def __init__(self) -> None:
+        super().__init__()
+        self.net = nn.Linear(2 * 3 + 8, 8 * 7)
+
+    def action_loss(self, batch: dict) -> torch.Tensor:
+        feats = torch.cat([batch["views"][v].mean((2, 3)) for v in ("third", "wrist")] + [batch["proprio"]], 1)
+        return (self.net(feats).view(-1, 8, 7) - batch["actions"]).abs().mean()
+
+    def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
+        return self.action_loss(batch)
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        self.log("val/loss", self.action_loss(batch), batch_size=len(batch["instruction"]))
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return torch.optim.SGD(self.parameters(), lr=0.01)
+
+
+@pytest.mark.filterwarnings("ignore:You're resuming from a checkpoint that ended before the epoch ended")
+def test_stats_travel_with_the_checkpoint(suite: Path, tmp_path: Path) -> None:
+    dm = MultiViewDataModule(suite, batch_size=4, val_fraction=0.25, normalization="mean_std", cache_in_memory=True)
+    kw = {
+        "limit_val_batches": 1,
+        "logger": False,
+        "enable_checkpointing": False,
+        "enable_progress_bar": False,
+        "enable_model_summary": False,
+        "num_sanity_val_steps": 0,
+        "default_root_dir": tmp_path,
+        "accelerator": "cpu",
+    }
+    trainer = pl.Trainer(max_steps=2, **kw)
+    trainer.fit(_TinyPolicy(), datamodule=dm)
+    ckpt = tmp_path / "last.ckpt"
+    trainer.save_checkpoint(ckpt)
+    state = torch.load(ckpt, weights_only=True)["MultiViewDataModule"]  # plain types only
+    assert ActionStats.from_dict(state["action_stats"]) == dm.action_stats
+    assert state["val_episodes"] == dm.val_dataset.episode_ids
+
+    # resuming restores the statistics into a datamodule built with other settings
+    resumed = MultiViewDataModule(suite, batch_size=4, val_fraction=0.25, normalization="bounds_q99")
+    pl.Trainer(max_steps=3, **kw).fit(_TinyPolicy(), datamodule=resumed, ckpt_path=ckpt)
+    assert resumed.action_stats == dm.action_stats
+
+    # load_state_dict works before or after setup
+    fresh = MultiViewDataModule(suite, normalization="bounds_q99")
+    fresh.load_state_dict(state)
+    fresh.setup()
+    assert fresh.action_stats == dm.action_stats and fresh.proprio_stats == dm.proprio_stats
+    late = MultiViewDataModule(suite)
+    late.setup()
+    assert late.action_stats.mode == "bounds_q99"
+    late.load_state_dict(state)
+    assert late.train_dataset.action_stats.mode == "mean_std"
+    torch.testing.assert_close(late.train_dataset[0]["actions"], dm.dataset[0]["actions"])

@@ -1,0 +1,212 @@
+"""Tests of ViewSwapCallback and its composition with FastATCallback (the SFT->AT+Swap recipe)."""
+
+from __future__ import annotations
+
+import sys
+import warnings
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import pytest
+import torch
+from lightning.fabric.utilities.exceptions import MisconfigurationException
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _toy import Recorder, ToyDataset, ToyPolicy, toy_loader, trainer_kwargs  # noqa: E402
+
+from lightning_vrob.callbacks._schedule import StepSchedule  # noqa: E402
+from lightning_vrob.callbacks.fast_at import FastATCallback  # noqa: E402
+from lightning_vrob.callbacks.view_swap import ViewSwapCallback, at_plus_swap  # noqa: E402
+
+EPS = 8 / 255
+
+
+@pytest.fixture(autouse=True)
+def _quiet() -> Any:
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", ".*does not have many workers.*")
+        warnings.filterwarnings("ignore", ".*LeafSpec.*")
+        yield
+
+
+def fit(callbacks: list, *, n: int = 16, batch_size: int = 4, **kw: Any) -> L.Trainer:
+    L.seed_everything(0, verbose=False)
+    kw.setdefault("max_steps", 2)
+    trainer = L.Trainer(callbacks=callbacks, **trainer_kwargs(**kw))
+    trainer.fit(ToyPolicy(), toy_loader(n=n, batch_size=batch_size))
+    return trainer
+
+
+def batches(n: int = 16, batch_size: int = 4) -> list[dict[str, Any]]:
+    ds = ToyDataset(n)
+    return [
+        {
+            "third": ds.third[i : i + batch_size],
+            "wrist": ds.wrist[i : i + batch_size],
+            "actions": ds.actions[i : i + batch_size],
+            "proprio": ds.proprio[i : i + batch_size],
+            "instruction": ds.instruction[i : i + batch_size],
+        }
+        for i in range(0, n, batch_size)
+    ]
+
+
+def classify(seen: dict[str, torch.Tensor], clean: dict[str, Any]) -> list[str]:
+    """Per sample: 'clean', 'swap_third', 'swap_wrist', 'drop_third', 'drop_wrist', 'perturbed' or 'other'."""
+    out = []
+    for i in range(seen["third"].shape[0]):
+        same = {v: torch.equal(seen[v][i], clean[v][i]) for v in ("third", "wrist")}
+        if all(same.values()):
+            out.append("clean")
+            continue
+        changed = [v for v in same if not same[v]]
+        if len(changed) == 1:
+            v = changed[0]
+            if float(seen[v][i].abs().max()) == 0.0:
+                out.append(f"drop_{v}")
+                continue
+            donors = [j for j in range(clean[v].shape[0]) if j != i and torch.equal(seen[v][i], clean[v][j])]
+            if donors:
+                out.append(f"swap_{v}")
+                continue
+        d = max(float((seen[v][i] - clean[v][i]).abs().max()) for v in ("third", "wrist"))
+        out.append("perturbed" if d <= EPS + 1e-6 else "other")
+    return out
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"prob": -0.1}, r"prob: expected a number in \[0, 1\], got -0.1"),
+        ({"mode": "shuffle"}, r"mode: expected one of \['swap', 'dropout', 'noise'\], got 'shuffle'"),
+        ({"views": "side"}, r"views: expected one of \['both', 'third', 'wrist'\], got 'side'"),
+        ({"sample_prob": 2}, r"sample_prob: expected a number in \[0, 1\], got 2"),
+        ({"seed": "x"}, "seed: expected an int, got 'x'"),
+        ({"prob": 0.5, "schedule_offset": 0.6}, "schedule_offset: the window"),
+        ({"schedule_seed": None}, "schedule_seed: expected an int, got None"),
+    ],
+)
+def test_constructor_validation(kwargs: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        ViewSwapCallback(**kwargs)
+
+
+def test_swap_semantics_in_training() -> None:
+    rec = Recorder()
+    cb = ViewSwapCallback(prob=1.0)
+    fit([cb, rec], max_steps=4)
+    n_third = 0
+    for seen, keys, clean in zip(rec.views, rec.batch_keys, batches(), strict=True):
+        kinds = classify(seen, clean)
+        assert all(k in ("swap_third", "swap_wrist") for k in kinds), kinds  # every sample, exactly one view
+        n_third += kinds.count("swap_third")
+        assert keys["instruction"] == clean["instruction"]
+        assert torch.equal(keys["actions"], clean["actions"]) and torch.equal(keys["proprio"], clean["proprio"])
+    assert 0 < n_third < 16
+
+
+def test_sample_fraction_and_frac_third_logging() -> None:
+    rec = Recorder()
+    trainer = fit([ViewSwapCallback(prob=1.0, views="third", sample_prob=0.5), rec], max_steps=8, n=64, batch_size=8)
+    kinds = [k for seen, clean in zip(rec.views, batches(64, 8), strict=True) for k in classify(seen, clean)]
+    assert set(kinds) <= {"swap_third", "clean"}
+    assert 0.3 < kinds.count("swap_third") / len(kinds) < 0.7
+    m = trainer.callback_metrics
+    assert float(m["train/swap/active"]) == 1.0 and "train/swap/frac_third" in m
+    assert float(m["train/swap/frac_third"]) == float(m["train/swap/frac_samples"])
+
+
+@pytest.mark.parametrize("mode", ["dropout", "noise"])
+def test_dropout_and_noise_modes(mode: str) -> None:
+    rec = Recorder()
+    fit([ViewSwapCallback(prob=1.0, mode=mode), rec], max_steps=2)
+    for seen, clean in zip(rec.views, batches(), strict=False):
+        kinds = classify(seen, clean)
+        if mode == "dropout":
+            assert all(k in ("drop_third", "drop_wrist") for k in kinds), kinds
+        else:
+            assert all(k == "other" for k in kinds), kinds
+            assert 0.0 <= float(seen["third"].min()) and float(seen["wrist"].max()) <= 1.0
+            for i in range(seen["third"].shape[0]):  # exactly one view of each sample untouched
+                same = [torch.equal(seen[v][i], clean[v][i]) for v in ("third", "wrist")]
+                assert sum(same) == 1
+
+
+def test_batch_of_one_warns_once_and_skips() -> None:
+    rec = Recorder()
+    with pytest.warns(UserWarning, match="a batch of size 1 cannot be swapped") as record:
+        trainer = fit([ViewSwapCallback(prob=1.0), rec], max_steps=3, n=3, batch_size=1)
+    assert sum("cannot be swapped" in str(w.message) for w in record) == 1
+    ds = ToyDataset(3)
+    for i, seen in enumerate(rec.views):
+        assert torch.equal(seen["third"][0], ds.third[i]) and torch.equal(seen["wrist"][0], ds.wrist[i])
+    assert float(trainer.callback_metrics["train/swap/active"]) == 0.0
+
+
+def test_rejects_non_contract_batch() -> None:
+    cb = ViewSwapCallback(prob=1.0)
+    with pytest.raises(MisconfigurationException, match=r"batch\['views'\] has no view\(s\) \['wrist'\]"):
+        cb.on_train_batch_start(
+            type("T", (), {"global_step": 0, "global_rank": 0})(), ToyPolicy(), {"views": {"third": 1}}, 0
+        )
+
+
+def test_at_plus_swap_split_over_1000_steps() -> None:
+    at, swap = at_plus_swap(0.75)
+    assert isinstance(at, FastATCallback) and isinstance(swap, ViewSwapCallback)
+    at_steps = [at.is_active(t) for t in range(1000)]
+    swap_steps = [swap.is_active(t) for t in range(1000)]
+    assert not any(a and s for a, s in zip(at_steps, swap_steps, strict=True))  # mutually exclusive
+    assert abs(sum(at_steps) / 1000 - 0.75) <= 0.03
+    assert abs(sum(swap_steps) / 1000 - 0.25) <= 0.03
+    assert all(a or s for a, s in zip(at_steps, swap_steps, strict=True))
+    # the same split via explicit constructor arguments, for a different schedule seed
+    at2, swap2 = FastATCallback(prob=0.75, schedule_seed=9), ViewSwapCallback(prob=0.25, schedule_seed=9, schedule_offset=0.75)
+    a2 = sum(at2.is_active(t) for t in range(1000))
+    assert abs(a2 / 1000 - 0.75) <= 0.03
+    assert not any(at2.is_active(t) and swap2.is_active(t) for t in range(1000))
+    assert sum(StepSchedule(0.25, 0.0, 9).active(t) for t in range(1000)) != 0
+    with pytest.raises(ValueError, match="swap_prob: at_prob \\+ swap_prob must be <= 1"):
+        at_plus_swap(0.8, 0.3)
+
+
+def test_at_plus_swap_in_training() -> None:
+    """Each optimiser step is either adversarial or swapped, as the schedule says (accumulation 2)."""
+    rec = Recorder()
+    at, swap = at_plus_swap(0.5, eps=EPS, ramp_steps=0)
+    steps = 8
+    fit([at, swap, rec], max_steps=steps, accumulate_grad_batches=2, n=64, batch_size=4)
+    cleans = batches(64, 4)
+    for k, seen in enumerate(rec.views):
+        step = k // 2
+        kinds = set(classify(seen, cleans[k]))
+        if at.is_active(step):
+            assert kinds == {"perturbed"}, (step, kinds)
+        else:
+            assert swap.is_active(step) and kinds <= {"swap_third", "swap_wrist"}, (step, kinds)
+    assert len({at.is_active(t) for t in range(steps)}) == 2  # both kinds occurred
+
+
+class NoRestore(ViewSwapCallback):
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        pass
+
+
+@pytest.mark.parametrize("cls", [ViewSwapCallback, NoRestore])
+def test_resume_reproduces_swaps(tmp_path: Path, cls: type) -> None:
+    full = Recorder()
+    fit([ViewSwapCallback(prob=1.0, seed=4), full], max_epochs=2, max_steps=-1, n=32, batch_size=8)
+    first = Recorder()
+    trainer = fit([cls(prob=1.0, seed=4), first], max_epochs=1, max_steps=-1, n=32, batch_size=8)
+    ckpt = tmp_path / "e1.ckpt"
+    trainer.save_checkpoint(ckpt)
+    second = Recorder()
+    trainer = L.Trainer(callbacks=[cls(prob=1.0, seed=4), second], **trainer_kwargs(max_epochs=2))
+    trainer.fit(ToyPolicy(), toy_loader(n=32, batch_size=8), ckpt_path=str(ckpt))
+    resumed = first.views + second.views
+    same = all(torch.equal(a[v], b[v]) for a, b in zip(full.views, resumed, strict=True) for v in a)
+    assert same == (cls is ViewSwapCallback)
+    cb = ViewSwapCallback()
+    cb.load_state_dict({})
+    assert cb.state_dict() == {"version": 1, "batches_seen": 0, "seed": 0, "warned": False}
