@@ -5,11 +5,14 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# One intra-op thread: on 2 shared cores (simulator workers, DataLoader workers) more threads were measured
+# to slow torch 3-8x (MEASURED.md); one thread also keeps timings and float reductions repeatable.
+torch.set_num_threads(1)
 
 
 def make_batch(b: int = 4, size: int = 32, t: int = 8, a: int = 7, p: int = 8, seed: int = 0) -> dict:

@@ -25,22 +25,19 @@ def _true_weight() -> Tensor:
 
 
 class PooledViewData(Dataset):
-    """Frames whose actions depend on both views: ``a = W (f_third - f_wrist) + noise``, ``f`` = channel means.
+    """Two cameras seeing the same per-sample state ``s`` (channel brightness) with independent pixel noise.
 
-    Each view has its own per-sample brightness, so both views carry information about the action.
+    Actions are ``a = W s + noise``, so either view alone is informative and a policy may use one or both.
     """
 
     def __init__(self, n: int = 32, size: int = 8, seed: int = 0) -> None:
         g = torch.Generator().manual_seed(seed)
-        self.views = {}
-        for v in ("third", "wrist"):
-            base = torch.rand(n, 3, 1, 1, generator=g) * 0.6 + 0.2
-            self.views[v] = (base + 0.05 * torch.randn(n, 3, size, size, generator=g)).clamp(0, 1)
-        f = {v: x.mean(dim=(2, 3)) for v, x in self.views.items()}
-        w = _true_weight()
-        self.actions = ((f["third"] - f["wrist"]) @ w.T).view(n, CHUNK, ADIM) + 0.05 * torch.randn(
-            n, CHUNK, ADIM, generator=g
-        )
+        state = torch.rand(n, 3, 1, 1, generator=g) * 0.6 + 0.2
+        self.views = {
+            v: (state + 0.05 * torch.randn(n, 3, size, size, generator=g)).clamp(0, 1) for v in ("third", "wrist")
+        }
+        noise = 0.05 * torch.randn(n, CHUNK, ADIM, generator=g)
+        self.actions = (state.flatten(1) @ _true_weight().T).view(n, CHUNK, ADIM) + noise
 
     def __len__(self) -> int:
         return self.actions.shape[0]
@@ -56,14 +53,15 @@ class PooledViewData(Dataset):
 class PooledLinearPolicy(L.LightningModule):
     """Linear policy on per-view channel means; a view not in ``use_views`` is multiplied by zero (ignored).
 
-    With both views it starts at the data's true weights (``+W`` on third, ``-W`` on wrist), so the two views
-    carry equal gradient mass; with one view the other gets exactly zero gradient and black-out effect.
+    It starts at the data's true weights split over the views it uses (``W / 2`` each with both views, ``W`` on
+    the one view otherwise): with both views they carry equal gradient mass; with one view the other gets
+    exactly zero gradient and zero black-out effect.
     """
 
     def __init__(self, use_views: tuple[str, ...] = ("third", "wrist"), lr: float = 0.01) -> None:
         super().__init__()
-        w = _true_weight()
-        self.w = nn.ParameterDict({"third": nn.Parameter(w.clone()), "wrist": nn.Parameter(-w.clone())})
+        w = _true_weight() / len(use_views)
+        self.w = nn.ParameterDict({v: nn.Parameter(w.clone()) for v in ("third", "wrist")})
         self.use = {v: float(v in use_views) for v in ("third", "wrist")}
         self.lr = lr
 
@@ -182,7 +180,7 @@ def test_alarm_streak_logic():
     out = [alarm.update(_trainer(a=a, b=b)) for a, b in seq]
     # a healthy validation resets; a change of direction restarts the count; fires at the 3rd "third" in a row
     assert out == [None, None, None, None, None, None, "third"]
-    assert [h["count"] for h in alarm.history] == [1, 2, 0, 1, 1, 2, 0]
+    assert [h["count"] for h in alarm.history] == [1, 2, 0, 1, 1, 2, 3]
     mixed = CollapseAlarm(monitors=("a", "b"), patience=1)
     assert mixed.update(_trainer(a=0.1, b=0.9)) is None  # the shares disagree: no single direction
     strict = CollapseAlarm(monitors=("a", "b"), patience=1, require="all")
@@ -191,14 +189,16 @@ def test_alarm_streak_logic():
 
 
 def test_alarm_skips_missing_metrics_and_restores_state():
-    alarm = CollapseAlarm(monitors=("a",), patience=2)
-    alarm.update(_trainer(a=0.05))
-    with pytest.warns(UserWarning, match=r"CollapseAlarm: metric 'a' is missing or not finite"):
-        assert alarm.update(_trainer()) is None
-    assert alarm.consecutive == 1 and alarm.direction == "wrist"  # skipped: neither counted nor reset
-    fresh = CollapseAlarm(monitors=("a",), patience=2)
+    alarm = CollapseAlarm(monitors=("a", "b"), patience=3)
+    alarm.update(_trainer(a=0.05, b=0.1))
+    with pytest.warns(UserWarning, match=r"CollapseAlarm: metric 'b' is missing or not finite"):
+        alarm.update(_trainer(a=0.05, b=float("nan")))  # decided on 'a' alone
+    assert alarm.consecutive == 2 and alarm.direction == "wrist"
+    assert alarm.update(_trainer()) is None  # nothing to decide on: skipped, neither counted nor reset
+    assert alarm.consecutive == 2
+    fresh = CollapseAlarm(monitors=("a", "b"), patience=3)
     fresh.load_state_dict(alarm.state_dict())
-    assert fresh.update(_trainer(a=0.05)) == "wrist"  # the resumed streak completes
+    assert fresh.update(_trainer(a=0.05, b=0.1)) == "wrist"  # the resumed streak completes
     old = CollapseAlarm(monitors=("a",))
     old.load_state_dict({})  # an old checkpoint without alarm state loads with defaults
     assert old.consecutive == 0 and old.fired == []

@@ -27,12 +27,12 @@ def suite(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_split_is_by_episode_deterministic_and_stratified(suite: Path) -> None:
-    dm = MultiViewDataModule(suite, batch_size=4, val_fraction=0.25, split_seed=3)
+    dm = MultiViewDataModule(suite, batch_size=4, val_fraction=0.25, seed=3)
     dm.setup("fit")
     train, val = dm.train_dataset.episode_ids, dm.val_dataset.episode_ids
     assert len(val) == 3 and not set(train) & set(val) and sorted(train + val) == list(range(12))
     assert len({dm.dataset.all_episodes[g].task for g in val}) == 3  # one episode per task
-    again = MultiViewDataModule(suite, val_fraction=0.25, split_seed=3)
+    again = MultiViewDataModule(suite, val_fraction=0.25, seed=3)
     again.setup()
     assert again.val_dataset.episode_ids == val
     frames = {dm.val_dataset.locate(i)[0] for i in range(len(dm.val_dataset))}
@@ -81,6 +81,7 @@ def test_arguments_are_validated(suite: Path) -> None:
         MultiViewDataModule(suite, normalization="q99")
     with pytest.raises(RuntimeError, match="call setup"):
         _ = MultiViewDataModule(suite).action_stats
+    assert getattr(MultiViewDataModule(suite), "action_stats", None) is None  # also an AttributeError
 
 
 class _TinyPolicy(pl.LightningModule):

@@ -119,8 +119,10 @@ def test_actions_and_proprio_are_normalised_with_dataset_stats(one_file: Path) -
     np.testing.assert_array_equal(a[:, 6], raw_a[1:5, 6])  # gripper passes through
     raw = MultiViewChunkDataset(one_file, normalization="none")
     np.testing.assert_allclose(raw[3]["proprio"].numpy(), np.concatenate([ee[3], grip[3]]).astype(np.float32))
-    ms = MultiViewChunkDataset(one_file, normalization="mean_std", raw_gripper=False)
+    assert ds.proprio_stats.mode == "none"  # raw proprio by default (env proprio feeds the policy as is)
+    ms = MultiViewChunkDataset(one_file, normalization="mean_std", raw_gripper=False, proprio_normalization=None)
     assert ms.action_stats.unnormalized_dims == () and ms.proprio_stats.mode == "mean_std"
+    np.testing.assert_allclose(ms.proprio_stats.unnormalize(ms[3]["proprio"].numpy()), raw[3]["proprio"], atol=1e-5)
 
 
 def test_resize_and_cache_agree(one_file: Path) -> None:

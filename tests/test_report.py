@@ -292,3 +292,18 @@ def test_to_markdown_formatting() -> None:
         "| AT  |     – | –      |",
     ]
     assert "+62.75" in to_markdown(df, digits=2, signed=True, footnote="")
+
+
+def test_global_step_from_closed_loop_folders_and_mixed_records(tmp_path: Path) -> None:
+    run = tmp_path / "cl"
+    _write_jsonl(run / "closed_loop" / "epoch=0-step=50" / "episodes.jsonl", _episodes("s", "clean", [False, True], step=None))
+    _write_jsonl(run / "closed_loop" / "epoch=1-step=100" / "episodes.jsonl", _episodes("s", "clean", [True, True], step=None))
+    _write_jsonl(run / "extra.jsonl", _episodes("s", "clean", [False], step=None, seed0=9))  # no step anywhere
+    data = load_run(run)
+    assert data.steps == [50, 100]
+    assert any("global_step 50 of 2 episode(s) read from the folder name" in n for n in data.notes)
+    assert any("1 episode(s) without global_step are left out" in n for n in data.notes)
+    t = success_table([data])
+    assert t.loc["cl", "Original"] == 100.0 and t.attrs["n"]["cl"]["Original"] == 2
+    assert success_table([data], step=50).loc["cl", "Original"] == 50.0
+    assert metric_curve(data, "val/rollout/clean/success").to_dict() == {50: 0.5, 100: 1.0}

@@ -136,11 +136,26 @@ def project(delta: Tensor, eps: float, norm: Norm = "linf") -> Tensor:
 
 
 def _draw(shape: torch.Size, like: Tensor, generator: torch.Generator | None, kind: str) -> Tensor:
-    """Uniform [0,1) or standard normal draws with ``like``'s dtype/device from ``generator``'s device."""
+    """Standard normal or ``U(0, 1)`` draws with ``like``'s dtype/device, made on ``generator``'s device."""
     device = like.device if generator is None else generator.device
     fn = torch.rand if kind == "uniform" else torch.randn
     out = fn(shape, generator=generator, device=device, dtype=like.dtype)
     return out.to(like.device, non_blocking=True) if out.device != like.device else out
+
+
+def _random_point(x: Tensor, eps: float, norm: Norm, generator: torch.Generator | None) -> Tensor:
+    """``clip(x + delta0, 0, 1)`` for a random ``delta0`` in the ball (see :func:`random_start`)."""
+    if norm == "linf":
+        if generator is None or generator.device == x.device:
+            delta = torch.empty_like(x).uniform_(-eps, eps, generator=generator)
+        else:
+            delta = torch.empty(x.shape, dtype=x.dtype, device=generator.device).uniform_(-eps, eps, generator=generator)
+            delta = delta.to(x.device, non_blocking=True)
+    else:
+        d = _draw(x.shape, x, generator, "normal")
+        r = _draw(torch.Size([x.shape[0]]), x, generator, "uniform").view(-1, *([1] * (x.ndim - 1))) * eps
+        delta = d.mul_(r / (_per_sample_norm(d) + _TINY))
+    return delta.add_(x).clamp_(0.0, 1.0)
 
 
 def random_start(x: Tensor, eps: float, norm: Norm = "linf", generator: torch.Generator | None = None) -> Tensor:
@@ -149,7 +164,8 @@ def random_start(x: Tensor, eps: float, norm: Norm = "linf", generator: torch.Ge
     ``linf``: ``delta ~ U(-eps, eps)`` per pixel (Wong et al. 2020). ``l2``: per sample, a uniformly random
     direction (a normalised Gaussian) scaled to a radius ``r ~ U(0, eps)``; note that this puts more mass near
     the centre than a uniform draw from the ball's volume would (which concentrates at ``r ~ eps`` in
-    high dimension). In both cases ``x + delta`` is then clamped to ``[0, 1]``.
+    high dimension). In both cases ``x + delta`` is then clamped to ``[0, 1]``. :func:`pgd` uses exactly these
+    draws (same generator calls), so ``x + random_start(x, ...)`` is its starting point.
 
     Args:
         x: clean images (B, 3, H, W) in ``[0, 1]``.
@@ -158,13 +174,8 @@ def random_start(x: Tensor, eps: float, norm: Norm = "linf", generator: torch.Ge
         generator: source of randomness (any device; draws are moved to ``x.device``).
     """
     _check_norm(norm)
-    if norm == "linf":
-        delta = (_draw(x.shape, x, generator, "uniform") * 2.0 - 1.0) * eps
-    else:
-        d = _draw(x.shape, x, generator, "normal")
-        r = _draw(torch.Size([x.shape[0]]), x, generator, "uniform").view(-1, *([1] * (x.ndim - 1))) * eps
-        delta = d / (_per_sample_norm(d) + _TINY) * r
-    return (x + delta).clamp_(0.0, 1.0) - x
+    with torch.no_grad():
+        return _random_point(x.detach(), eps, norm, generator) - x.detach()
 
 
 def _check_loss(loss: object) -> Tensor:
@@ -247,17 +258,20 @@ def pgd(
     active = [v for v in targets if eps_v[v] > 0.0]
     if not active:
         return dict(clean)
+    # Work in image space: adv = clip(x + delta). Under l_inf the projection onto the ball and the clamp to
+    # [0, 1] are then one clamp to the precomputed per-pixel bounds [max(x - eps, 0), min(x + eps, 1)].
     with torch.no_grad():
-        deltas = {
-            v: random_start(clean[v], eps_v[v], norm, generator) if random_init else torch.zeros_like(clean[v])
-            for v in active
+        bounds = {}
+        if norm == "linf":
+            bounds = {v: ((clean[v] - eps_v[v]).clamp_(min=0.0), (clean[v] + eps_v[v]).clamp_(max=1.0)) for v in active}
+        adv = {
+            v: _random_point(clean[v], eps_v[v], norm, generator) if random_init else clean[v].clone() for v in active
         }
     for _ in range(steps):
-        leaves = {v: d.requires_grad_(True) for v, d in deltas.items()}
+        leaves = {v: a.requires_grad_(True) for v, a in adv.items()}  # d loss / d adv == d loss / d delta
         with torch.enable_grad():  # also when called under no_grad (e.g. from an evaluation loop)
             inputs = dict(clean)
-            for v, d in leaves.items():
-                inputs[v] = clean[v] + d
+            inputs.update(leaves)
             loss = _check_loss(loss_fn(inputs))
             if loss_scale != 1.0:
                 loss = loss * loss_scale
@@ -271,21 +285,19 @@ def pgd(
         with torch.no_grad():
             new = {}
             for v, g in zip(active, grads, strict=True):
-                d = leaves[v].detach()
+                a = leaves[v].detach()
                 if g is None:  # the loss ignores this view: nothing to ascend
-                    new[v] = d
+                    new[v] = a
                     continue
-                g = torch.where(torch.isfinite(g), g, torch.zeros_like(g))
+                g = torch.nan_to_num(g, nan=0.0)  # a fresh tensor (autograd may return expanded views)
                 if norm == "linf":
-                    step = g.sign() * alpha_v[v]
+                    new[v] = torch.clamp(torch.add(a, g.sign_(), alpha=alpha_v[v]), *bounds[v])
                 else:
-                    step = g * (alpha_v[v] / (_per_sample_norm(g) + _TINY))
-                d = project(d + step, eps_v[v], norm)
-                new[v] = (clean[v] + d).clamp_(0.0, 1.0) - clean[v]
-            deltas = new
+                    d = (a - clean[v]) + g * (alpha_v[v] / (_per_sample_norm(g) + _TINY))
+                    new[v] = project(d, eps_v[v], "l2").add_(clean[v]).clamp_(0.0, 1.0)
+            adv = new
     out = dict(clean)
-    for v, d in deltas.items():
-        out[v] = (clean[v] + d).clamp_(0.0, 1.0)
+    out.update(adv)
     return out
 
 

@@ -4,7 +4,8 @@ From one or more run directories this builds what the paper reports:
 
 - the success table, Original / Camera / Robot / Language / Light / Background / Noise / Layout / Total
   (Original = the ``clean`` condition; every cell pools its rollouts over all suites; **Total pools every
-  rollout of the LIBERO-Plus axes present**, it is not the mean of the axis rates, paper Appendix B);
+  rollout of the LIBERO-Plus axes present**, it is not the mean of the axis rates: the paper's evaluation
+  protocol in the appendix);
 - deltas in percentage points against a baseline run;
 - the view-intervention table (black-out and graded blur of each view, collapse index, regime);
 - the reliance map of all runs on one PNG (x: success with the third-person view corrupted, y: success with
@@ -16,7 +17,8 @@ A run directory is searched recursively for
 
 - rollout JSONL files (``**/*.jsonl``), one episode per line with at least ``suite``, ``task_id``,
   ``init_state``, ``condition``, ``seed``, ``success``, ``steps``, ``wall_s``, ``error`` and ``global_step``
-  (the training step of the evaluated checkpoint; missing means one evaluation). Episode-spec fields may
+  (the training step of the evaluated checkpoint; when missing it is read from a ``...step=S`` folder name
+  such as ``closed_loop/epoch=0-step=500/episodes.jsonl``, else it is one evaluation). Episode-spec fields may
   also sit in a nested ``spec`` object. A torn last line (a run still writing) is skipped with a note, and
   so are lines that are not episodes; an episode with an ``error`` counts as a failure; an episode
   recorded twice (same spec and ``global_step``, e.g. a resumed evaluation) counts once.
@@ -81,6 +83,7 @@ ROLLOUT_FIELDS: tuple[str, ...] = (
 _EPISODE_KEY: tuple[str, ...] = ("suite", "task_id", "init_state", "condition", "seed", "severity", "global_step")
 _CONDITION_ORDER = ("clean", *SHIFT_AXES, "blackout_third", "blackout_wrist")
 _ROLLOUT_METRIC = re.compile(r"^val/rollout/([^/]+)/success$")
+_PATH_STEP = re.compile(r"(?:^|[-_])step=(\d+)(?:$|[-_.])")
 _DASH = "–"
 
 
@@ -128,7 +131,7 @@ class RunData:
             step = steps[-1]
         elif step not in steps:
             raise ValueError(f"step: run {self.name!r} has no rollouts at global_step {step}; its steps are {steps}")
-        return self.rollouts[self.rollouts["global_step"] == step], step
+        return self.rollouts[(self.rollouts["global_step"] == step).fillna(False).astype(bool)], step
 
     def filter_suites(self, suites: Sequence[str]) -> RunData:
         """A copy keeping only the rollouts of ``suites``."""
@@ -137,6 +140,15 @@ class RunData:
 
 def _natural_key(path: Path) -> tuple[Any, ...]:
     return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", str(path)))
+
+
+def _step_from_path(rel: Path) -> int | None:
+    """``S`` of the deepest ``...step=S`` folder (Lightning's ``epoch=E-step=S`` naming) in ``rel``, else None."""
+    for part in reversed(rel.parent.parts):
+        m = _PATH_STEP.search(part)
+        if m:
+            return int(m.group(1))
+    return None
 
 
 def _as_bool(value: Any) -> bool:
@@ -271,9 +283,16 @@ def load_run(run_dir: str | Path, name: str | None = None, *, dedupe: bool = Tru
         notes += file_notes
         if recs:
             files.append(f)
-            rel = str(f.relative_to(path))
+            rel = f.relative_to(path)
+            path_step = _step_from_path(rel)
+            n_inferred = 0
             for r in recs:
-                r["_file"] = rel
+                r["_file"] = str(rel)
+                if _as_step(r.get("global_step")) is None and path_step is not None:
+                    r["global_step"] = path_step
+                    n_inferred += 1
+            if n_inferred:
+                notes.append(f"{f}: global_step {path_step} of {n_inferred} episode(s) read from the folder name")
             records += recs
     rollouts = _rollout_frame(records)
     if dedupe:
@@ -358,10 +377,9 @@ def success_table(runs: Sequence[RunData], step: int | None = None) -> pd.DataFr
         >>> import pandas as pd
         >>> df = pd.DataFrame({"condition": ["clean", "camera", "noise", "noise"], "success": [1, 1, 0, 1],
         ...                    "crashed": [False] * 4, "global_step": pd.array([None] * 4, dtype="Int64")})
-        >>> success_table([RunData("a", Path("."), df, pd.DataFrame())])[["Original", "Camera", "Noise", "Total"]]
-              Original  Camera  Noise      Total
-        run
-        a        100.0   100.0   50.0  66.666667
+        >>> t = success_table([RunData("a", Path("."), df, pd.DataFrame())])
+        >>> t.loc["a", ["Original", "Camera", "Noise"]].tolist(), round(float(t.loc["a", "Total"]), 2)  # Total: 2 of 3
+        ([100.0, 100.0, 50.0], 66.67)
     """
     rows, steps, counts, crashed = {}, {}, {}, {}
     for run in runs:
@@ -495,7 +513,7 @@ def _footnote(df: pd.DataFrame) -> str:
         step = steps.get(run)
         where = f" (step {step})" if step is not None else ""
         extra = ""
-        if kind == "success":
+        if kind == "success" and cells:
             axes = sum(1 for col in TABLE_COLUMNS[1:-1] if n.get(col))
             extra = f" over {axes}/{len(SHIFT_AXES)} axes"
             c = df.attrs.get("crashed", {}).get(run, {})
@@ -841,7 +859,7 @@ def build_parser() -> argparse.ArgumentParser:
             "metrics.csv files. Total pools every LIBERO-Plus-axis rollout (not the mean of the axes)."
         ),
         epilog="Example: vrob-report runs/sft runs/direct_at --baseline sft --out report/",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories (searched recursively)")
     p.add_argument("--names", nargs="+", metavar="NAME", default=None,
@@ -857,7 +875,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keep-duplicates", action="store_true",
                    help="count an episode recorded twice (same spec and global_step) twice")
     p.add_argument("--sufficient-ratio", type=float, default=DEFAULT_SUFFICIENT_RATIO,
-                   help="fraction of clean success a single view must keep to count as sufficient (regime)")
+                   help="fraction of clean success a single view must keep to count as sufficient, for the "
+                   f"regime (default: {DEFAULT_SUFFICIENT_RATIO})")
     p.add_argument("--quiet", action="store_true", help="do not print the Markdown tables")
     return p
 
@@ -866,6 +885,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``vrob-report``; returns the exit code (argument and input errors exit with code 2)."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    if not 0.0 < args.sufficient_ratio <= 1.0:
+        parser.error(f"--sufficient-ratio: expected a number in (0, 1], got {args.sufficient_ratio}")
     try:
         runs = load_runs(args.run_dirs, args.names, dedupe=not args.keep_duplicates)
         if args.suites:

@@ -52,26 +52,6 @@ DEFAULT_CONDITIONS: tuple[str, ...] = ("clean", "blackout_third", "blackout_wris
 Runner = Callable[..., Sequence[Any]]
 
 
-@dataclasses.dataclass(frozen=True)
-class _PlanSpec:
-    """Stand-in for ``lightning_vrob.sim.rollout.EpisodeSpec`` when the simulator package is not importable."""
-
-    suite: str
-    task_id: int
-    init_state: int
-    condition: str = "clean"
-    seed: int = 0
-    severity: int | None = None
-
-
-def _spec_type() -> Callable[..., Any]:
-    try:
-        from lightning_vrob.sim.rollout import EpisodeSpec
-    except ImportError:
-        return _PlanSpec
-    return EpisodeSpec
-
-
 def build_episode_plan(
     suites: Sequence[str] = LIBERO_SUITES,
     task_ids: Sequence[int] | Mapping[str, Sequence[int]] = tuple(range(10)),
@@ -128,7 +108,8 @@ def build_episode_plan(
         raise ValueError(f"init_states: expected an int >= 1 or a sequence of ints >= 0, got {init_states!r}")
     if severity is not None and (not _is_nonneg_int(severity) or severity < 1):
         raise ValueError(f"severity: expected None or an int >= 1, got {severity!r}")
-    spec = _spec_type()
+    from lightning_vrob.sim.rollout import EpisodeSpec  # numpy-only import; the simulator is imported by workers
+
     plan = []
     for cond in conditions:
         for si, suite in enumerate(suites):
@@ -136,7 +117,7 @@ def build_episode_plan(
                 for init in inits:
                     ep_seed = mix_seed(seed, si, int(task), init) % (2**31)
                     plan.append(
-                        spec(
+                        EpisodeSpec(
                             suite=suite,
                             task_id=int(task),
                             init_state=init,
@@ -244,6 +225,10 @@ class ClosedLoopEvalCallback(Callback):
         log_per_suite: also log per-suite success rates.
         progress_bar: show a progress bar over the episodes (rank zero).
         plots: write the PNG reliance map and curves.
+        carry_forward: at validations without an evaluation, put the last evaluation's values into
+            ``trainer.callback_metrics`` (not the loggers), so a ``ModelCheckpoint``/``EarlyStopping``
+            monitoring them always finds its key (Lightning raises otherwise) while logged curves hold only real
+            evaluations; the first validation of a fit then always evaluates.
 
     Raises:
         ValueError: an argument is out of range or malformed (the message names it and its value).
@@ -292,6 +277,7 @@ class ClosedLoopEvalCallback(Callback):
         log_per_suite: bool = True,
         progress_bar: bool = True,
         plots: bool = True,
+        carry_forward: bool = True,
     ) -> None:
         super().__init__()
         if every_n_epochs is not None and every_n_steps is not None:
@@ -345,6 +331,8 @@ class ClosedLoopEvalCallback(Callback):
         self._log_per_suite = bool(log_per_suite)
         self._progress_bar = bool(progress_bar)
         self._plots = bool(plots)
+        self._carry_forward = bool(carry_forward)
+        self._last_logged: dict[str, float] = {}
         self._last_epoch = -1
         self._last_bucket = 0
         self.history: list[dict[str, Any]] = []
@@ -376,6 +364,12 @@ class ClosedLoopEvalCallback(Callback):
             return False
         if trainer.state.fn != "fit":
             return True
+        if self._carry_forward and not self._last_logged:
+            # the first validation of a fit evaluates, so monitors of the rollout metrics always find a value
+            self._last_epoch = trainer.current_epoch
+            if self._every_n_steps is not None:
+                self._last_bucket = max(self._last_bucket, trainer.global_step // self._every_n_steps)
+            return True
         if self._every_n_steps is not None:
             bucket = trainer.global_step // self._every_n_steps
             if bucket > self._last_bucket:
@@ -391,9 +385,15 @@ class ClosedLoopEvalCallback(Callback):
 
     @override
     def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        if not self._due(trainer):
-            return
-        self.evaluate(trainer, pl_module)
+        if self._due(trainer):
+            self.evaluate(trainer, pl_module)
+        elif self._carry_forward and self._last_logged and not trainer.sanity_checking:
+            # into trainer.callback_metrics only: ModelCheckpoint/EarlyStopping (which read it in
+            # on_validation_end) see the latest evaluation, the loggers' curves hold only real evaluations.
+            # (pl_module.log(..., logger=False) cannot be used: Lightning forbids changing a key's arguments.)
+            metrics = trainer.callback_metrics
+            for name, value in self._last_logged.items():
+                metrics.setdefault(name, torch.tensor(value))
 
     # --------------------------------------------------------------------------------------- evaluation
     def _resolve_runner(self) -> Runner:
@@ -408,6 +408,21 @@ class ClosedLoopEvalCallback(Callback):
             return self._dirpath
         base = trainer.log_dir or trainer.default_root_dir  # log_dir broadcasts: called on every rank
         return Path(base) / "closed_loop"
+
+    def _eval_dir(self, trainer: L.Trainer, epoch: int, step: int) -> Path:
+        """A fresh folder per evaluation (``-v1``, ``-v2``... when one exists: the runner would otherwise take the
+        old JSONL's episodes as done), chosen on rank zero and broadcast."""
+        base = self._out_dir(trainer)
+        path = None
+        if trainer.is_global_zero:
+            path = base / f"epoch={epoch}-step={step}"
+            k = 0
+            while path.exists():
+                k += 1
+                path = base / f"epoch={epoch}-step={step}-v{k}"
+            path.mkdir(parents=True)
+        path = Path(trainer.strategy.broadcast(str(path) if path is not None else None))
+        return path
 
     def _run_shard(
         self, trainer: L.Trainer, pl_module: L.LightningModule, shard: list[Any], eval_dir: Path, gathered: bool
@@ -426,7 +441,15 @@ class ClosedLoopEvalCallback(Callback):
             from tqdm.auto import tqdm
 
             bar = tqdm(total=len(shard), desc="closed-loop eval", unit="episode", leave=False, dynamic_ncols=True)
-            kwargs["progress"] = bar
+            n_ok = [0, 0]
+
+            def on_result(result: Any) -> None:
+                n_ok[0] += int(episode_success(result))
+                n_ok[1] += 1
+                bar.update(1)
+                bar.set_postfix(success=f"{n_ok[0] / n_ok[1]:.2f}")
+
+            kwargs["on_result"] = on_result
         kwargs.update(self._runner_kwargs)
         kwargs = {k: v for k, v in kwargs.items() if var_kw or k in names}
         results: list[Any]
@@ -469,11 +492,8 @@ class ClosedLoopEvalCallback(Callback):
         t0 = time.perf_counter()
         world, rank = max(int(trainer.world_size), 1), int(trainer.global_rank)
         step, epoch = int(trainer.global_step), int(trainer.current_epoch)
-        eval_dir = self._out_dir(trainer) / f"epoch={epoch}-step={step}"
         gathered = world > 1
-        if trainer.is_global_zero:
-            eval_dir.mkdir(parents=True, exist_ok=True)
-        trainer.strategy.barrier("closed_loop_eval_dir")
+        eval_dir = self._eval_dir(trainer, epoch, step)
         index = list(range(rank, len(self._plan), world))
         shard = [self._plan[i] for i in index]
         records = self._run_shard(trainer, pl_module, shard, eval_dir, gathered)
@@ -570,7 +590,10 @@ class ClosedLoopEvalCallback(Callback):
         return summary
 
     def _log(self, pl_module: L.LightningModule, summary: dict[str, Any], sync: bool) -> None:
+        logged: dict[str, float] = {}
+
         def log(name: str, value: float) -> None:
+            logged[name] = float(value)
             pl_module.log(name, float(value), on_step=False, on_epoch=True, sync_dist=sync, batch_size=1)
 
         for cond, rate in summary["rates"].items():
@@ -585,6 +608,7 @@ class ClosedLoopEvalCallback(Callback):
         if "collapse_index" in summary:
             log("val/view/collapse_index", summary["collapse_index"])
             log("val/view/regime", summary["regime_code"])
+        self._last_logged = logged
 
     def _write(
         self, trainer: L.Trainer, eval_dir: Path, summary: dict[str, Any], records: list[dict[str, Any]], gathered: bool
@@ -644,16 +668,15 @@ class ClosedLoopEvalCallback(Callback):
             "history": [_jsonable(h) for h in self.history],
             "last_epoch": self._last_epoch,
             "last_bucket": self._last_bucket,
+            "last_logged": dict(self._last_logged),
         }
 
     @override
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.history = [dict(h) for h in state_dict.get("history", [])]
-        for h in self.history:
-            if h.get("collapse_index") is None:
-                h["collapse_index"] = None
         self._last_epoch = int(state_dict.get("last_epoch", -1))
         self._last_bucket = int(state_dict.get("last_bucket", 0))
+        self._last_logged = {str(k): float(v) for k, v in state_dict.get("last_logged", {}).items()}
 
 
 def _gather_records(records: list[dict[str, Any]], world: int) -> list[dict[str, Any]]:

@@ -531,11 +531,12 @@ class CollapseAlarm(Callback):
 
     A share below ``low`` means the loss barely depends on the third view (**wrist-dominant**), above ``high``
     that it barely depends on the wrist view (**third-dominant**). A validation is *collapsed* when any
-    (``require="any"``) or every (``require="all"``) monitored share is out of band in the same direction.
+    (``require="any"``) or every (``require="all"``) monitored share is out of band in the same direction; monitors that are missing or not
+    finite (``blackout_share_third`` is nan when no black-out raises the loss) are left out of the decision.
     After ``patience`` consecutive collapsed validations in one direction the alarm fires once: a warning
     naming the values, then the ``action``; the count then restarts, so a persisting collapse fires again
-    after another ``patience`` validations. Validations where a monitored metric is missing or not finite
-    are skipped (they neither count nor reset).
+    after another ``patience`` validations. Validations where no monitored metric is available are
+    skipped (they neither count nor reset).
 
     Why these defaults: the paper's gradient analysis (Appendix C) finds a third-view share of 0.435 while
     the policy still uses both views and 0.146 once it has become wrist-dominant; a share outside
@@ -657,16 +658,18 @@ class CollapseAlarm(Callback):
         for m in self._monitors:
             v = metrics.get(m)
             v = float(v) if v is not None else float("nan")
-            if not math.isfinite(v):
-                if not self._missing_warned:
-                    rank_zero_warn(
-                        f"CollapseAlarm: metric {m!r} is missing or not finite at step {trainer.global_step}; this "
-                        "validation is skipped (is ViewRelianceProbe among the callbacks?). Available: "
-                        f"{sorted(k for k in metrics if k.startswith('val/'))}"
-                    )
-                    self._missing_warned = True
-                return None
-            values[m] = v
+            if math.isfinite(v):
+                values[m] = v
+            elif not self._missing_warned:
+                rank_zero_warn(
+                    f"CollapseAlarm: metric {m!r} is missing or not finite at step {trainer.global_step}; it is left "
+                    "out of this validation's decision (is ViewRelianceProbe among the callbacks? "
+                    "blackout_share_third is nan when no black-out raises the loss). Available: "
+                    f"{sorted(k for k in metrics if k.startswith('val/'))} (warned once)"
+                )
+                self._missing_warned = True
+        if not values:
+            return None
         direction = self.classify(values)
         if direction is None:
             self._count, self._direction = 0, None

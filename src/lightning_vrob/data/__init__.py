@@ -9,7 +9,7 @@
 
 from typing import Any
 
-from lightning_vrob.data.datamodule import MultiViewDataModule, collate_batch, split_episodes
+from lightning_vrob.data.datamodule import MultiViewDataModule, NotSetUpError, collate_batch, split_episodes
 from lightning_vrob.data.dataset import (
     LIBERO_PROPRIO_KEYS,
     LIBERO_VIEW_KEYS,
@@ -60,6 +60,7 @@ __all__ = [
     "MultiViewChunkDataset",
     "MultiViewDataModule",
     "NormMode",
+    "NotSetUpError",
     "VideoFrameReader",
     "collate_batch",
     "index_colour",

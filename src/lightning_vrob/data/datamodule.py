@@ -1,7 +1,7 @@
 """LightningDataModule over :class:`~lightning_vrob.data.dataset.MultiViewChunkDataset`.
 
 The train/val split is by episode (never by frame, so no validation frame has a near-duplicate neighbour in
-training), deterministic in ``split_seed`` and stratified by task: episodes are shuffled within each task and
+training), deterministic in ``seed`` and stratified by task: episodes are shuffled within each task and
 the validation episodes are taken round-robin across tasks. Normalisation statistics are computed once over
 the whole dataset (all episodes, as OpenVLA does) and shared by both splits; they are exposed as
 ``action_stats`` / ``proprio_stats`` after :meth:`MultiViewDataModule.setup` and saved in the datamodule's
@@ -23,6 +23,11 @@ from typing_extensions import override
 from lightning_vrob.batch import VIEW_NAMES
 from lightning_vrob.data.dataset import EpisodeInfo, EpisodeSource, MultiViewChunkDataset
 from lightning_vrob.data.stats import ActionStats, as_action_stats, check_norm_mode
+
+
+class NotSetUpError(RuntimeError, AttributeError):
+    """A datamodule attribute was read before ``setup()`` (an AttributeError too, so ``getattr(dm, name, None)``
+    returns the default)."""
 
 
 def _plain(value: Any) -> Any:
@@ -116,14 +121,16 @@ class MultiViewDataModule(LightningDataModule):
         val_fraction: fraction of episodes held out for validation (split by episode, stratified by task).
         normalization: ``"bounds_q99"`` (OpenVLA), ``"bounds"``, ``"mean_std"`` or ``"none"``.
         raw_gripper: leave the gripper (last action dim) unnormalised.
-        proprio_normalization: proprio mode (None: same as ``normalization``).
+        proprio_normalization: proprio mode; ``"none"`` (default) feeds raw proprio, so a policy can take the
+            env's proprio as is at rollout time; None: same as ``normalization`` (then the policy must normalise
+            env proprio with :attr:`proprio_stats` too).
         use_proprio: include ``proprio`` in batches.
         view_keys: ``{"third": key, "wrist": key}`` dataset keys of the two views (None: per format default).
         proprio_keys: keys concatenated into proprio (None: per format default).
         action_key: the action key (None: ``actions`` for HDF5, ``action`` for LeRobot).
         flip: rotate frames 180° once (None: True for LIBERO HDF5, False for LeRobot).
         cache_in_memory: decode all frames once in :meth:`setup` (fast path for small datasets / CPU training).
-        split_seed: seed of the episode split.
+        seed: seed of the episode split.
         action_stats: statistics to use instead of computing them (dict from ``ActionStats.to_dict`` or a JSON path).
         proprio_stats: the same for proprio.
         val_batch_size: validation batch size (None: ``batch_size``).
@@ -156,14 +163,14 @@ class MultiViewDataModule(LightningDataModule):
         val_fraction: float = 0.1,
         normalization: str = "bounds_q99",
         raw_gripper: bool = True,
-        proprio_normalization: str | None = None,
+        proprio_normalization: str | None = "none",
         use_proprio: bool = True,
         view_keys: dict[str, str] | None = None,
         proprio_keys: Sequence[str] | None = None,
         action_key: str | None = None,
         flip: bool | None = None,
         cache_in_memory: bool = False,
-        split_seed: int = 0,
+        seed: int = 0,
         action_stats: Mapping[str, Any] | str | Path | None = None,
         proprio_stats: Mapping[str, Any] | str | Path | None = None,
         val_batch_size: int | None = None,
@@ -201,7 +208,7 @@ class MultiViewDataModule(LightningDataModule):
             "action_key": action_key,
             "flip": flip,
             "cache_in_memory": cache_in_memory,
-            "split_seed": split_seed,
+            "seed": seed,
             "val_batch_size": val_batch_size,
             "pin_memory": pin_memory,
             "persistent_workers": persistent_workers,
@@ -223,7 +230,7 @@ class MultiViewDataModule(LightningDataModule):
         self.action_key = action_key
         self.flip = flip
         self.cache_in_memory = cache_in_memory
-        self.split_seed = split_seed
+        self.seed = seed
         self.val_batch_size = val_batch_size or batch_size
         self.pin_memory = pin_memory
         self.persistent_workers = num_workers > 0 if persistent_workers is None else bool(persistent_workers)
@@ -257,14 +264,14 @@ class MultiViewDataModule(LightningDataModule):
             proprio_stats=self._given_proprio_stats,
             cache_in_memory=self.cache_in_memory,
         )
-        train_ids, val_ids = split_episodes(full.all_episodes, self.val_fraction, self.split_seed)
+        train_ids, val_ids = split_episodes(full.all_episodes, self.val_fraction, self.seed)
         self.dataset = full
         self.train_dataset = full.subset(train_ids)
         self.val_dataset = full.subset(val_ids) if val_ids else None
 
     def _require_setup(self, what: str) -> MultiViewChunkDataset:
         if self.dataset is None:
-            raise RuntimeError(f"MultiViewDataModule.{what}: call setup() first")
+            raise NotSetUpError(f"MultiViewDataModule.{what}: call setup() first")
         return self.dataset
 
     @property

@@ -5,7 +5,7 @@ One item of :class:`MultiViewChunkDataset` is one timestep ``t`` of one demonstr
     item["views"]          {"third": (3,H,W), "wrist": (3,H,W)}  float32 in [0, 1], upright
     item["instruction"]    str
     item["actions"]        (T, A) float32   normalised actions t .. t+T-1
-    item["proprio"]        (P,)   float32   normalised proprio at t (when use_proprio)
+    item["proprio"]        (P,)   float32   proprio at t (raw by default; when use_proprio)
     item["action_is_pad"]  (T,)   bool      True where the chunk ran past the episode end
     item["episode_index"]  int              global episode id in the dataset
     item["frame_index"]    int              t
@@ -486,7 +486,8 @@ class MultiViewChunkDataset(Dataset):
             ``"bounds"``, ``"mean_std"`` or ``"none"``.
         raw_gripper: leave the last action dimension (the gripper, already in {-1, +1} in LIBERO) unnormalised,
             as OpenVLA does.
-        proprio_normalization: mode for proprio (None: same as ``normalization``); the gripper rule does not apply.
+        proprio_normalization: mode for proprio; ``"none"`` (default) keeps raw proprio so a policy can take the
+            env's proprio as is; None: same as ``normalization`` (the gripper rule does not apply to proprio).
         action_stats: precomputed statistics (an :class:`ActionStats`, its dict, or a JSON path) instead of
             computing them from these episodes; their own mode and unnormalised dims are used.
         proprio_stats: the same for proprio.
@@ -525,7 +526,7 @@ class MultiViewChunkDataset(Dataset):
         action_key: str | None = None,
         normalization: str = "bounds_q99",
         raw_gripper: bool = True,
-        proprio_normalization: str | None = None,
+        proprio_normalization: str | None = "none",
         action_stats: ActionStats | Mapping[str, Any] | str | Path | None = None,
         proprio_stats: ActionStats | Mapping[str, Any] | str | Path | None = None,
         cache_in_memory: bool = False,

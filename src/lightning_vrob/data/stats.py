@@ -73,7 +73,8 @@ class ActionStats:
         >>> bool(np.abs(y[:, :6]).max() <= 1.0), bool((y[:, 6] == a[:, 6]).all())  # gripper left raw
         (True, True)
         >>> stats2 = ActionStats.from_dict(stats.to_dict())
-        >>> bool(np.allclose(stats2.unnormalize(stats2.normalize(a[:5])), a[:5], atol=1e-5))
+        >>> inside = a[:5] / 2  # within [q01, q99], so not clipped
+        >>> bool(np.allclose(stats2.unnormalize(stats2.normalize(inside)), inside, atol=1e-5))
         True
     """
 

@@ -623,3 +623,73 @@ def run_expert(
         final_state=env.get_state(),
         error="" if success else (expert.error or f"no success within {limit} steps"),
     )
+
+
+class ExpertReplayPolicy:
+    """A policy that replays recorded action sequences, one per episode, through the rollout runner.
+
+    It reads which episode each batch row belongs to from the runner's ``set_rollout_context`` hook, and returns
+    the next ``chunk`` recorded actions of that episode (no-op actions after the end). Physics is deterministic,
+    so replaying the expert's actions reproduces the expert's outcome: an end-to-end check of the runner.
+
+    Args:
+        actions: ``EpisodeSpec.key`` -> (N, 7) actions (see :func:`record_expert_actions`).
+        chunk: actions returned per call (T).
+
+    Raises:
+        KeyError: at call time, for an episode with no recorded actions.
+    """
+
+    def __init__(self, actions: dict[str, np.ndarray], chunk: int = 8) -> None:
+        if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+            raise ValueError(f"chunk: expected an int >= 1, got {chunk!r}")
+        self.actions = {k: np.asarray(v, dtype=np.float32).reshape(-1, 7) for k, v in actions.items()}
+        self.chunk = chunk
+        self._contexts: list[Any] = []
+        self.calls = 0
+
+    def set_rollout_context(self, contexts: list[Any]) -> None:
+        self._contexts = list(contexts)
+
+    def predict_action_chunk(self, views: Any, instruction: list[str], proprio: Any = None) -> np.ndarray:
+        if len(self._contexts) != len(instruction):
+            raise RuntimeError(
+                f"ExpertReplayPolicy: got {len(instruction)} rows but {len(self._contexts)} rollout contexts; "
+                "it only works inside lightning_vrob.sim.rollout.run_episodes"
+            )
+        self.calls += 1
+        out = np.tile(WAIT_ACTION.astype(np.float32), (len(instruction), self.chunk, 1))
+        for row, ctx in enumerate(self._contexts):
+            seq = self.actions[ctx.spec.key]
+            part = seq[ctx.step : ctx.step + self.chunk]
+            out[row, : len(part)] = part
+        return out
+
+
+def record_expert_actions(specs: Any, *, max_steps: int | None = None) -> tuple[dict[str, np.ndarray], dict[str, ExpertEpisode]]:
+    """Run the expert (no rendering) on clean episode specs and return their action sequences.
+
+    Args:
+        specs: ``EpisodeSpec`` objects (condition ``clean``).
+        max_steps: step limit override.
+
+    Returns:
+        (``spec.key`` -> (N, 7) actions, ``spec.key`` -> :class:`ExpertEpisode`).
+    """
+    from lightning_vrob.sim.envs import make_env
+
+    by_task: dict[tuple[str, int], list[Any]] = {}
+    for s in specs:
+        if s.condition != "clean":
+            raise ValueError(f"specs: the expert is recorded on clean episodes, got condition {s.condition!r}")
+        by_task.setdefault((s.suite, s.task_id), []).append(s)
+    actions, episodes = {}, {}
+    for (suite, task_id), group in by_task.items():
+        env = make_env(suite, task_id, render=False)
+        try:
+            for s in group:
+                ep = run_expert(env, s.init_state, seed=s.seed, max_steps=max_steps)
+                actions[s.key], episodes[s.key] = ep.actions, ep
+        finally:
+            env.close()
+    return actions, episodes

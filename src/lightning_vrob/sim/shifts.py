@@ -41,6 +41,7 @@ import ast
 import math
 import os
 import re
+import weakref
 import zlib
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
@@ -63,6 +64,8 @@ __all__ = [
     "BACKGROUND_TABLE",
     "SEVERITY_LEVELS",
     "SHIFT_CONDITIONS",
+    "THIRD_IMAGE_KEY",
+    "WRIST_IMAGE_KEY",
     "AxisAssetReport",
     "BackgroundShift",
     "CameraShift",
@@ -83,6 +86,8 @@ __all__ = [
     "parse_bddl_language",
     "read_bddl_language",
     "refresh_observation",
+    "restore_model",
+    "strip_leaked_parameters",
 ]
 
 SHIFT_CONDITIONS: tuple[str, ...] = ("camera", "robot", "language", "light", "background", "noise", "layout")
@@ -91,8 +96,9 @@ NOISE_KINDS: tuple[str, ...] = ("gaussian", "motion_blur", "zoom_blur", "fog", "
 BACKGROUND_MATERIALS: tuple[str, ...] = ("floorplane", "walls_mat", "table_texture", "table_legs", "table_mat")
 
 # ----------------------------------------------------------------------------------------------------------------
-# Severity tables. Signed parameters are drawn with magnitude uniform in [0.5, 1] x the level's maximum and a
-# random sign, so a level always means a perturbation of about that size (never a near-zero draw).
+# Severity tables. Geometric and intensity parameters (camera, robot, light diffuse / specular / tilt / ambient,
+# layout xy / yaw) are drawn with magnitude uniform in [0.5, 1] x the level's maximum and a random sign, so a level
+# always means a perturbation of about that size (never a near-zero draw); colours are drawn uniformly.
 # ----------------------------------------------------------------------------------------------------------------
 
 #: Camera: max |azimuth| (deg), max |elevation change| (deg), max |relative distance change|, max |roll| (deg).
@@ -144,6 +150,7 @@ LANGUAGE_TABLE: dict[int, tuple[str, ...]] = {
     4: ("verbs", "structure", "nouns", "frame"),
     5: ("verbs", "structure", "nouns", "frame", "context"),
 }
+
 THIRD_IMAGE_KEY = "agentview_image"
 WRIST_IMAGE_KEY = "robot0_eye_in_hand_image"
 
@@ -254,39 +261,42 @@ def _mat_to_quat(mat: np.ndarray) -> np.ndarray:
     return quat
 
 
-class _ModelPatch:
-    """Remembers the original values of the model entries a shift edits, to undo them on a reused model."""
+# Original values of every model entry a shift edited, per MuJoCo model (weakly keyed: a model rebuilt by
+# ``hard_reset=True`` starts clean and the old record goes with the old model).
+_PRISTINE: weakref.WeakKeyDictionary[Any, dict[tuple[str, Any], np.ndarray]] = weakref.WeakKeyDictionary()
 
-    def __init__(self) -> None:
-        self._model_id: int | None = None
-        self._orig: dict[tuple[str, Any], np.ndarray] = {}
-        self._applied: dict[tuple[str, Any], np.ndarray] = {}
 
-    def begin(self, model: Any) -> None:
-        """Undo the previous edits if ``model`` is the model they were made on, then start a new set."""
-        if (
-            self._model_id == id(model._model)
-            and self._applied
-            and all(np.array_equal(getattr(model, f)[i], v) for (f, i), v in self._applied.items())
-        ):
-            self.undo(model)
-        self._model_id = id(model._model)
-        self._orig, self._applied = {}, {}
+def _model_set(model: Any, field_name: str, index: Any, value: Any) -> None:
+    """Write ``model.<field_name>[index] = value``, remembering the original value for :func:`restore_model`."""
+    record = _PRISTINE.setdefault(model._model, {})
+    arr = getattr(model, field_name)
+    if (field_name, index) not in record:
+        record[(field_name, index)] = np.array(arr[index], copy=True)
+    arr[index] = value
 
-    def set(self, model: Any, field_name: str, index: Any, value: Any) -> None:
-        arr = getattr(model, field_name)
-        key = (field_name, index)
-        if key not in self._orig:
-            self._orig[key] = np.array(arr[index], copy=True)
-        arr[index] = value
-        self._applied[key] = np.array(arr[index], copy=True)
 
-    def undo(self, model: Any) -> None:
-        if self._model_id != id(model._model):
-            return
-        for (f, i), v in self._orig.items():
-            getattr(model, f)[i] = v
-        self._orig, self._applied = {}, {}
+def restore_model(env: Any) -> int:
+    """Undo every model edit any shift made to the env's current model (cameras, lights, materials).
+
+    :meth:`Shift.after_reset` calls it first, so edits never carry over between episodes on a reused model
+    (``hard_reset=False``); call it yourself before a clean episode on a raw LIBERO env with ``hard_reset=False``.
+    (:class:`lightning_vrob.sim.envs.SimEnv` restores its own model snapshot between episodes as well.)
+
+    Args:
+        env: a LIBERO env, :class:`~lightning_vrob.sim.envs.SimEnv` or robosuite env.
+
+    Returns:
+        The number of model entries restored.
+    """
+    inner = _unwrap(env)
+    model = inner.sim.model
+    record = _PRISTINE.pop(model._model, None)
+    if not record:
+        return 0
+    for (field_name, index), value in record.items():
+        getattr(model, field_name)[index] = value
+    inner.sim.forward()
+    return len(record)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -338,12 +348,17 @@ class Shift(abc.ABC):
     def after_reset(self, env: Any, rng: np.random.Generator | None = None) -> None:
         """Apply the episode's perturbation to the env; call after every reset + ``set_init_state``.
 
+        Model edits left by any earlier shift on the same model are undone first (:func:`restore_model`), so one
+        shift applies per episode.
+
         Args:
             env: the LIBERO env (``OffScreenRenderEnv``) or its robosuite env.
             rng: the adapter's generator for this episode (one integer is drawn from it), or None.
         """
         erng = self._episode_rng(rng)
         self._params = {}
+        if env is not None:
+            restore_model(env)
         self._apply(env, erng)
 
     @abc.abstractmethod
@@ -358,8 +373,9 @@ class Shift(abc.ABC):
         """Return the instruction the policy sees (default: unchanged)."""
         return text
 
-    def undo(self, env: Any) -> None:  # noqa: B027 - optional hook
-        """Undo model edits on an env whose model is reused (``hard_reset=False``); state edits end at reset."""
+    def undo(self, env: Any) -> None:
+        """Undo the model edits (see :func:`restore_model`); state edits (robot, layout) end at the next reset."""
+        restore_model(env)
 
     def describe(self) -> dict[str, Any]:
         """The parameters actually applied in the current episode, JSON-serialisable (for the JSONL log)."""
@@ -418,7 +434,6 @@ class CameraShift(Shift):
         if not isinstance(camera, str) or not camera:
             raise ValueError(f"`camera` must be a camera name, got {camera!r}")
         self.camera = camera
-        self._patch = _ModelPatch()
 
     def sample(self, rng: np.random.Generator, level: int) -> dict[str, float]:
         """Draw azimuth / elevation / roll (deg) and distance scale for ``level``."""
@@ -482,7 +497,6 @@ class CameraShift(Shift):
         inner = _unwrap(env)
         sim = inner.sim
         model, data = sim.model, sim.data
-        self._patch.begin(model)
         cid = _name2id(model, "mjOBJ_CAMERA", self.camera)
         if cid < 0:
             raise ValueError(f"`camera` {self.camera!r} is not in the scene")
@@ -497,15 +511,10 @@ class CameraShift(Shift):
         pivot = self.pivot_of(pos_w, rot_w, target)
         params = self.sample(rng, self._level)
         new_pos_w, new_rot_w = self.new_pose(pos_w, rot_w, pivot, **params)
-        self._patch.set(model, "cam_pos", cid, b_rot.T @ (new_pos_w - b_pos))
-        self._patch.set(model, "cam_quat", cid, _mat_to_quat(b_rot.T @ new_rot_w))
+        _model_set(model, "cam_pos", cid, b_rot.T @ (new_pos_w - b_pos))
+        _model_set(model, "cam_quat", cid, _mat_to_quat(b_rot.T @ new_rot_w))
         sim.forward()
         self._params = _to_jsonable({"camera": self.camera, **params, "pivot": pivot, "pos": new_pos_w})
-
-    def undo(self, env: Any) -> None:
-        inner = _unwrap(env)
-        self._patch.undo(inner.sim.model)
-        inner.sim.forward()
 
 
 def _objects_centroid(inner: Any) -> np.ndarray | None:
@@ -638,13 +647,11 @@ class LightShift(Shift):
 
     def __init__(self, severity: int | None = None, seed: int = 0) -> None:
         super().__init__(severity, seed)
-        self._patch = _ModelPatch()
 
     def _apply(self, env: Any, rng: np.random.Generator) -> None:
         inner = _unwrap(env)
         sim = inner.sim
         model = sim.model
-        self._patch.begin(model)
         row = LIGHT_TABLE[self._level]
         gain = 1.0 + _signed(rng, row["diffuse_frac"])
         tint = 1.0 + rng.uniform(-row["tint"], row["tint"], size=3)
@@ -665,11 +672,11 @@ class LightShift(Shift):
             if new_d[2] > -0.2:  # keep the light pointing down onto the scene
                 new_d[2] = -0.2
                 new_d = new_d / np.linalg.norm(new_d)
-            self._patch.set(model, "light_diffuse", i, diffuse)
-            self._patch.set(model, "light_ambient", i, amb)
-            self._patch.set(model, "light_specular", i, spec)
-            self._patch.set(model, "light_dir", i, new_d)
-            self._patch.set(model, "light_castshadow", i, shadows)
+            _model_set(model, "light_diffuse", i, diffuse)
+            _model_set(model, "light_ambient", i, amb)
+            _model_set(model, "light_specular", i, spec)
+            _model_set(model, "light_dir", i, new_d)
+            _model_set(model, "light_castshadow", i, shadows)
             lights.append({"diffuse": diffuse, "ambient": amb, "specular": spec, "dir": new_d})
         sim.forward()
         self._params = _to_jsonable(
@@ -682,11 +689,6 @@ class LightShift(Shift):
                 "lights": lights,
             }
         )
-
-    def undo(self, env: Any) -> None:
-        inner = _unwrap(env)
-        self._patch.undo(inner.sim.model)
-        inner.sim.forward()
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -715,7 +717,6 @@ class BackgroundShift(Shift):
         if isinstance(materials, str) or not materials or not all(isinstance(m, str) for m in materials):
             raise ValueError(f"`materials` must be a non-empty sequence of material names, got {materials!r}")
         self.materials = tuple(materials)
-        self._patch = _ModelPatch()
 
     @staticmethod
     def scene_textures(inner: Any) -> list[int]:
@@ -737,7 +738,6 @@ class BackgroundShift(Shift):
         inner = _unwrap(env)
         sim = inner.sim
         model = sim.model
-        self._patch.begin(model)
         row = BACKGROUND_TABLE[self._level]
         textures = self.scene_textures(inner)
         role = 1  # mjTEXROLE_RGB
@@ -750,7 +750,7 @@ class BackgroundShift(Shift):
             alpha = row["tint_strength"] * rng.uniform(0.75, 1.0)
             rgba = np.array(model.mat_rgba[mid], dtype=np.float64)
             rgba[:3] = rgba[:3] * ((1.0 - alpha) + alpha * color)
-            self._patch.set(model, "mat_rgba", mid, rgba)
+            _model_set(model, "mat_rgba", mid, rgba)
             entry: dict[str, Any] = {"rgba": rgba}
             texid = np.array(model.mat_texid[mid])
             cur = int(texid[role]) if texid.ndim else int(texid)
@@ -762,16 +762,11 @@ class BackgroundShift(Shift):
                         texid[role] = new
                     else:
                         texid = np.array(new)
-                    self._patch.set(model, "mat_texid", mid, texid)
+                    _model_set(model, "mat_texid", mid, texid)
                     entry["texture"] = _id2name(model, "mjOBJ_TEXTURE", new)
             applied[mat_name] = entry
         sim.forward()
         self._params = _to_jsonable({"materials": applied})
-
-    def undo(self, env: Any) -> None:
-        inner = _unwrap(env)
-        self._patch.undo(inner.sim.model)
-        inner.sim.forward()
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -824,8 +819,8 @@ class LayoutShift(Shift):
             before = _object_penetrations(sim, body)
             placed = None
             for _ in range(self.max_tries):
-                dx, dy = rng.uniform(-row["xy_m"], row["xy_m"], size=2)
-                yaw = math.radians(rng.uniform(-row["yaw_deg"], row["yaw_deg"]))
+                dx, dy = _signed(rng, row["xy_m"]), _signed(rng, row["xy_m"])
+                yaw = math.radians(_signed(rng, row["yaw_deg"]))
                 q = q0.copy()
                 q[0] += dx
                 q[1] += dy
@@ -856,6 +851,7 @@ class LayoutShift(Shift):
         qidx = list(robot._ref_joint_pos_indexes) + list(robot._ref_gripper_joint_pos_indexes or [])
         vidx = list(robot._ref_joint_vel_indexes) + list(robot._ref_gripper_joint_vel_indexes or [])
         hold = np.array(sim.data.qpos[qidx])
+        sim.data.qacc_warmstart[:] = 0.0  # the solver's warm start would carry the previous episode into this one
         substeps = int(round(inner.control_timestep / inner.model_timestep))
         ctrl = np.array(sim.data.ctrl)
         for _ in range(self.settle_steps * substeps):
@@ -1437,7 +1433,10 @@ class LiberoPlusTask:
 
 
 def _task_names(root: Path, suite: str) -> list[str]:
-    """Task names of a suite: the upstream task map when present (read with ast, not imported), else BDDL stems."""
+    """Task names of a suite: the upstream task map when present (read with ast, not imported), else BDDL stems.
+
+    Without the task map, camera / robot / noise tasks are not listed: they have no BDDL file of their own.
+    """
     task_map = root / "benchmark" / "libero_suite_task_map.py"
     if task_map.is_file():
         tree = ast.parse(task_map.read_text(encoding="utf-8"))
