@@ -1,10 +1,12 @@
 """Step time of clean training vs FastATCallback vs ViewSwapCallback, side by side in one run.
 
-For each model the variants are timed in interleaved rounds (clean, FastAT, ViewSwap, AT+Swap, clean, ...) under
-a real ``Trainer``, so background load affects all of them alike; the reported number is the median over all
-timed steps of the interval from the first callback's ``on_train_batch_start`` (before the attack) to
-``on_train_batch_end`` (after the optimiser step). Warm-up steps of each fit are discarded. FastAT and
-ViewSwap run on every step (``prob=1``, the worst case); ``AT+Swap`` is the paper's 75/25 recipe.
+For each model the variants are timed in interleaved rounds (clean, FastAT, ViewSwap, ...) under
+a real ``Trainer`` (the order rotates from round to round and one untimed fit per variant warms up first), so
+background load affects all of them alike; the reported number is the median over all timed steps of the interval
+from the first callback's ``on_train_batch_start`` (before the attack) to ``on_train_batch_end`` (after the
+optimiser step). Warm-up steps of each fit are discarded. FastAT and ViewSwap run on every step (``prob=1``, the
+worst case); the paper's AT+Swap recipe (AT on 75% of the steps, Swap on 25%) is reported as the amortised
+``0.75 * FastAT + 0.25 * ViewSwap``.
 
 Targets: FastAT <= 2.05x clean (one extra forward plus an input-only backward is the floor), ViewSwap <= 1.02x.
 
@@ -37,9 +39,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 from lightning_vrob.callbacks.fast_at import FastATCallback  # noqa: E402
-from lightning_vrob.callbacks.view_swap import ViewSwapCallback, at_plus_swap  # noqa: E402
+from lightning_vrob.callbacks.view_swap import ViewSwapCallback  # noqa: E402
 
-VARIANTS = ("clean", "FastAT", "ViewSwap", "AT+Swap")
+VARIANTS = ("clean", "FastAT", "ViewSwap")
 
 
 class StepTimer(Callback):
@@ -111,8 +113,6 @@ def callbacks_for(variant: str) -> list[Callback]:
         return [FastATCallback(eps=1 / 255, ramp_steps=0)]
     if variant == "ViewSwap":
         return [ViewSwapCallback(prob=1.0)]
-    if variant == "AT+Swap":
-        return at_plus_swap(0.75, eps=1 / 255, ramp_steps=0)
     raise ValueError(f"variant: unknown {variant!r}")
 
 
@@ -123,22 +123,29 @@ def run_backbone(name: str, args: argparse.Namespace) -> dict[str, Any]:
     sample = make_sample(args.image_size, **layout)
     loader = DataLoader(FixedBatches(sample, args.batch_size * (args.steps + args.warmup)), batch_size=args.batch_size)
     times: dict[str, list[float]] = {v: [] for v in VARIANTS}
-    for _ in range(args.rounds):
-        for variant in VARIANTS:
-            timer = StepTimer(args.warmup)
-            trainer = L.Trainer(
-                accelerator="cpu",
-                devices=1,
-                max_steps=args.steps + args.warmup,
-                logger=False,
-                enable_checkpointing=False,
-                enable_progress_bar=False,
-                enable_model_summary=False,
-                num_sanity_val_steps=0,
-                callbacks=[timer, *callbacks_for(variant)],
-            )
-            trainer.fit(model, loader)
-            times[variant].extend(timer.times)
+
+    def fit(variant: str, steps: int, warmup: int) -> list[float]:
+        timer = StepTimer(warmup)
+        trainer = L.Trainer(
+            accelerator="cpu",
+            devices=1,
+            max_steps=steps + warmup,
+            logger=False,
+            enable_checkpointing=False,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+            num_sanity_val_steps=0,
+            callbacks=[timer, *callbacks_for(variant)],
+        )
+        trainer.fit(model, loader)
+        return timer.times
+
+    for variant in VARIANTS:  # untimed warm-up of every code path
+        fit(variant, 1, args.warmup)
+    for r in range(args.rounds):
+        order = VARIANTS[r % len(VARIANTS) :] + VARIANTS[: r % len(VARIANTS)]
+        for variant in order:
+            times[variant].extend(fit(variant, args.steps, args.warmup))
     med = {v: statistics.median(t) for v, t in times.items()}
     n_params = sum(p.numel() for p in model.parameters())
     n_train = sum(p.numel() for p in model.parameters() if p.requires_grad)
@@ -152,6 +159,9 @@ def run_backbone(name: str, args: argparse.Namespace) -> dict[str, Any]:
         ratio = med[v] / med["clean"]
         print(f"{v} {ratio:.2f}x  median {med[v] * 1e3:.1f} ms  (IQR {q[0] * 1e3:.1f}-{q[2] * 1e3:.1f} ms)  [{name}]")
         out[v] = {"median_s": med[v], "ratio": ratio, "p25_s": q[0], "p75_s": q[2], "n": len(times[v])}
+    amortised = (0.75 * med["FastAT"] + 0.25 * med["ViewSwap"]) / med["clean"]
+    print(f"AT+Swap {amortised:.2f}x  (amortised: FastAT on 75% of the steps, ViewSwap on 25%)  [{name}]")
+    out["AT+Swap"] = {"ratio": amortised}
     return out
 
 

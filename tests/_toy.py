@@ -185,9 +185,7 @@ class Recorder(Callback):
 
     @override
     def on_before_optimizer_step(self, trainer: L.Trainer, pl_module: L.LightningModule, optimizer: Any) -> None:
-        self.grads.append(
-            {n: p.grad.detach().clone() for n, p in pl_module.named_parameters() if p.grad is not None}
-        )
+        self.grads.append({n: p.grad.detach().clone() for n, p in pl_module.named_parameters() if p.grad is not None})
 
 
 class Replay(Callback):

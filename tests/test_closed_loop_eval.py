@@ -400,7 +400,10 @@ def test_real_simulator_episodes(tmp_path):
     assert float(m["val/rollout/crashed"]) == 0.0, cb.last
     assert float(m["val/rollout/clean/success"]) == 0.0
     recs = [json.loads(x) for x in (tmp_path / "cl" / "epoch=0-step=0" / "episodes.jsonl").read_text().splitlines()]
-    assert [r["condition"] for r in recs] == ["clean", "blackout_wrist"]
+    assert [r["condition"] for r in recs] == [
+        "clean",
+        "blackout_wrist",
+    ]  # plan order (the runner's is completion order)
     assert all(r["steps"] == 16 and r["instruction"] and r["error"] == "" for r in recs)
     assert all(Path(r["video_path"]).stat().st_size > 0 for r in recs)
     # the black-out reached the policy's wrist view only

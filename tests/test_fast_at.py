@@ -27,7 +27,6 @@ from _toy import (  # noqa: E402
     toy_loader,
     trainer_kwargs,
 )
-
 from lightning_vrob.batch import replace_views  # noqa: E402
 from lightning_vrob.callbacks.fast_at import FastATCallback  # noqa: E402
 

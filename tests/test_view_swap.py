@@ -14,7 +14,6 @@ from lightning.fabric.utilities.exceptions import MisconfigurationException
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _toy import Recorder, ToyDataset, ToyPolicy, toy_loader, trainer_kwargs  # noqa: E402
-
 from lightning_vrob.callbacks._schedule import StepSchedule  # noqa: E402
 from lightning_vrob.callbacks.fast_at import FastATCallback  # noqa: E402
 from lightning_vrob.callbacks.view_swap import ViewSwapCallback, at_plus_swap  # noqa: E402
@@ -162,7 +161,10 @@ def test_at_plus_swap_split_over_1000_steps() -> None:
     assert abs(sum(swap_steps) / 1000 - 0.25) <= 0.03
     assert all(a or s for a, s in zip(at_steps, swap_steps, strict=True))
     # the same split via explicit constructor arguments, for a different schedule seed
-    at2, swap2 = FastATCallback(prob=0.75, schedule_seed=9), ViewSwapCallback(prob=0.25, schedule_seed=9, schedule_offset=0.75)
+    at2, swap2 = (
+        FastATCallback(prob=0.75, schedule_seed=9),
+        ViewSwapCallback(prob=0.25, schedule_seed=9, schedule_offset=0.75),
+    )
     a2 = sum(at2.is_active(t) for t in range(1000))
     assert abs(a2 / 1000 - 0.75) <= 0.03
     assert not any(at2.is_active(t) and swap2.is_active(t) for t in range(1000))

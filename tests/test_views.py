@@ -79,7 +79,9 @@ def test_swap_view_choice_and_sample_fraction() -> None:
     assert (wrist_only == 1).all()
     views = _indexed_views(6)
     new, chosen, _ = swap_views(views, g, sample_prob=0.0)
-    assert (chosen == -1).all() and torch.equal(new["third"], views["third"]) and torch.equal(new["wrist"], views["wrist"])
+    assert (
+        (chosen == -1).all() and torch.equal(new["third"], views["third"]) and torch.equal(new["wrist"], views["wrist"])
+    )
     with pytest.raises(ValueError, match="View Swap needs a batch of at least 2 samples, got batch size 1"):
         swap_views(_indexed_views(1), g)
     with pytest.raises(ValueError, match=r"prob_view: unknown view\(s\) \['side'\]"):

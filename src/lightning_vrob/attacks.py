@@ -149,7 +149,9 @@ def _random_point(x: Tensor, eps: float, norm: Norm, generator: torch.Generator 
         if generator is None or generator.device == x.device:
             delta = torch.empty_like(x).uniform_(-eps, eps, generator=generator)
         else:
-            delta = torch.empty(x.shape, dtype=x.dtype, device=generator.device).uniform_(-eps, eps, generator=generator)
+            delta = torch.empty(x.shape, dtype=x.dtype, device=generator.device).uniform_(
+                -eps, eps, generator=generator
+            )
             delta = delta.to(x.device, non_blocking=True)
     else:
         d = _draw(x.shape, x, generator, "normal")

@@ -18,6 +18,7 @@ import dataclasses
 import inspect
 import json
 import math
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -196,8 +197,9 @@ class ClosedLoopEvalCallback(Callback):
     affected episodes, is reported with a warning, and never aborts training.
 
     Files, on global rank zero, under ``dirpath`` (default ``<trainer.log_dir>/closed_loop``), one folder
-    ``epoch=E-step=S`` per evaluation: ``episodes.jsonl`` (one record per episode; single-process runs let the
-    runner write it as it goes, DDP runs gather the shards to rank zero and write them merged),
+    ``epoch=E-step=S`` per evaluation: ``episodes.jsonl`` (one record per planned episode, in plan order, crashed
+    ones included; a single-process runner appends to it as episodes finish, then it is rewritten complete;
+    DDP runs gather the shards to rank zero with ``all_gather_object`` and write them merged),
     ``summary.json`` (rates, counts, collapse index, regime name), ``reliance_map.png``, MP4 videos of the
     first ``video_episodes`` episodes per condition (rank zero's shard; written by the runner, side-by-side
     views) under ``videos/``, also sent to ``WandbLogger.log_video`` (or any logger with a ``log_video``
@@ -531,7 +533,7 @@ class ClosedLoopEvalCallback(Callback):
             }
         )
         if trainer.is_global_zero:
-            self._write(trainer, eval_dir, summary, all_records, gathered)
+            self._write(trainer, eval_dir, summary, all_records)
         self.last = summary
         crashed = [r for r in all_records if r["crashed"]]
         if crashed:
@@ -611,14 +613,16 @@ class ClosedLoopEvalCallback(Callback):
         self._last_logged = logged
 
     def _write(
-        self, trainer: L.Trainer, eval_dir: Path, summary: dict[str, Any], records: list[dict[str, Any]], gathered: bool
+        self, trainer: L.Trainer, eval_dir: Path, summary: dict[str, Any], records: list[dict[str, Any]]
     ) -> None:
+        # the runner appended to episodes.jsonl as episodes finished (single process: crash-safe progress); the
+        # final file holds every planned episode in plan order, crashed ones included (DDP: all ranks merged)
         jsonl = eval_dir / "episodes.jsonl"
-        if gathered or not jsonl.exists():
-            # DDP: the merged shards; single process: only if the runner did not write its own JSONL
-            with jsonl.open("w") as f:
-                for rec in sorted(records, key=lambda r: r["plan_index"]):
-                    f.write(json.dumps(_jsonable(rec)) + "\n")
+        tmp = jsonl.with_suffix(".jsonl.tmp")
+        with tmp.open("w") as f:
+            for rec in sorted(records, key=lambda r: r["plan_index"]):
+                f.write(json.dumps(_jsonable(rec)) + "\n")
+        os.replace(tmp, jsonl)
         with (eval_dir / "summary.json").open("w") as f:
             json.dump(_jsonable(summary), f, indent=2)
         if self._plots:

@@ -52,7 +52,7 @@ from torch import Tensor
 from torch.nn.modules.batchnorm import _BatchNorm
 from typing_extensions import override
 
-from lightning_vrob.attacks import NORMS, VIEW_SETS, pgd, perturbation_norms, resolve_eps, resolve_target_views
+from lightning_vrob.attacks import NORMS, VIEW_SETS, perturbation_norms, pgd, resolve_eps, resolve_target_views
 from lightning_vrob.batch import VIEW_NAMES, replace_views
 from lightning_vrob.callbacks._schedule import StepSchedule, mix_seed, validate_int
 
