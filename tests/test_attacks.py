@@ -202,3 +202,14 @@ def test_validation_errors() -> None:
         fgsm_rs(net, views, EPS, loss_scale=0.0)
     assert resolve_target_views("both") == ("third", "wrist")
     assert resolve_eps({"third": 1, "wrist": 2, "x": 3}, ("wrist",)) == {"wrist": 2.0}
+
+
+@pytest.mark.parametrize(
+    "module", ["lightning_vrob.attacks", "lightning_vrob.views", "lightning_vrob.callbacks._schedule"]
+)
+def test_docstring_examples_run(module: str) -> None:
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0

@@ -237,7 +237,7 @@ def test_eps_ramp_and_prob() -> None:
 
 def test_logged_metrics() -> None:
     cb = FastATCallback(eps={"third": EPS, "wrist": EPS / 2}, ramp_steps=0, log_clean_loss=True)
-    _, trainer = fit([cb], max_steps=2, accumulate_grad_batches=2)
+    _, trainer = fit([cb], max_steps=2, accumulate_grad_batches=2, log_every_n_steps=1)
     m = trainer.callback_metrics
     for key in [
         "train/at/active",
@@ -254,19 +254,32 @@ def test_logged_metrics() -> None:
     assert float(m["train/at/delta_linf/wrist"]) <= EPS / 2 + 1e-6
     # adv_loss is the training loss on the perturbed batch (un-normalised from the accumulation)
     assert float(m["train/at/adv_loss"]) == pytest.approx(float(m["train/loss"]), rel=1e-6)
-    _, trainer = fit([FastATCallback(eps=EPS)], max_steps=1)
-    assert "train/at/clean_loss" not in trainer.callback_metrics
+    _, trainer = fit([FastATCallback(eps=EPS)], max_steps=1, log_every_n_steps=1)
+    assert "train/at/clean_loss" not in trainer.callback_metrics and "train/at/eps" in trainer.callback_metrics
+    # nothing is computed or logged on steps the trainer does not log
+    model, trainer = fit([FastATCallback(eps=EPS, ramp_steps=0, log_clean_loss=True)], max_steps=3, log_every_n_steps=100)
+    assert not any(k.startswith("train/at/") for k in trainer.callback_metrics)
+    assert model.loss_calls == 2 * 3  # attack + training step, no clean-loss forward
 
 
-def test_guard_logs_and_warns() -> None:
+def test_guard_logs_and_warns(tmp_path: Path) -> None:
+    from lightning.pytorch.loggers import CSVLogger
+
     cb = FastATCallback(eps=EPS, alpha=EPS / 4, ramp_steps=0, guard_every_n_steps=2, guard_steps=5, guard_ratio=1.0)
+    csv = CSVLogger(tmp_path, name="run", version=0)
     with pytest.warns(UserWarning, match="catastrophic overfitting suspected"):
-        _, trainer = fit([cb], max_steps=3, accumulate_grad_batches=2, n=24)
+        model, _ = fit([cb], max_steps=3, accumulate_grad_batches=2, n=24, logger=csv)
     assert cb.last_guard is not None
     g = cb.last_guard
     assert g["guard_pgd_loss"] > g["guard_clean_loss"]
     assert g["guard_gap"] == pytest.approx(g["guard_pgd_loss"] - g["guard_fgsm_loss"])
-    assert "train/at/guard_gap" in trainer.callback_metrics and "train/at/guard_efficiency" in trainer.callback_metrics
+    # guard at steps 0 and 2 (once per optimiser step, not per micro-batch): 3 evaluations + PGD-5 each
+    assert model.loss_calls == 2 * 6 + 2 * (3 + 5)
+    rows = (tmp_path / "run" / "version_0" / "metrics.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    assert "train/at/guard_gap" in header and "train/at/guard_efficiency" in header
+    col = header.index("train/at/guard_gap")
+    assert sum(1 for r in rows[1:] if r.split(",")[col] != "") == 2
     quiet = FastATCallback(eps=EPS, ramp_steps=0, guard_every_n_steps=1, guard_steps=5, guard_ratio=0.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)

@@ -107,7 +107,13 @@ def test_swap_semantics_in_training() -> None:
 
 def test_sample_fraction_and_frac_third_logging() -> None:
     rec = Recorder()
-    trainer = fit([ViewSwapCallback(prob=1.0, views="third", sample_prob=0.5), rec], max_steps=8, n=64, batch_size=8)
+    trainer = fit(
+        [ViewSwapCallback(prob=1.0, views="third", sample_prob=0.5), rec],
+        max_steps=8,
+        n=64,
+        batch_size=8,
+        log_every_n_steps=1,
+    )
     kinds = [k for seen, clean in zip(rec.views, batches(64, 8), strict=True) for k in classify(seen, clean)]
     assert set(kinds) <= {"swap_third", "clean"}
     assert 0.3 < kinds.count("swap_third") / len(kinds) < 0.7
@@ -135,7 +141,7 @@ def test_dropout_and_noise_modes(mode: str) -> None:
 def test_batch_of_one_warns_once_and_skips() -> None:
     rec = Recorder()
     with pytest.warns(UserWarning, match="a batch of size 1 cannot be swapped") as record:
-        trainer = fit([ViewSwapCallback(prob=1.0), rec], max_steps=3, n=3, batch_size=1)
+        trainer = fit([ViewSwapCallback(prob=1.0), rec], max_steps=3, n=3, batch_size=1, log_every_n_steps=1)
     assert sum("cannot be swapped" in str(w.message) for w in record) == 1
     ds = ToyDataset(3)
     for i, seen in enumerate(rec.views):
@@ -212,3 +218,12 @@ def test_resume_reproduces_swaps(tmp_path: Path, cls: type) -> None:
     cb = ViewSwapCallback()
     cb.load_state_dict({})
     assert cb.state_dict() == {"version": 1, "batches_seen": 0, "seed": 0, "warned": False}
+
+
+@pytest.mark.parametrize("module", ["lightning_vrob.callbacks.fast_at", "lightning_vrob.callbacks.view_swap"])
+def test_docstring_examples_run(module: str) -> None:
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(module), optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0

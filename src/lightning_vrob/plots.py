@@ -107,7 +107,7 @@ def plot_reliance_map(
     ax.set_xlabel("success, third-person view corrupted")
     ax.set_ylabel("success, wrist view corrupted")
     ax.grid(alpha=0.3)
-    ax.legend(loc="center", fontsize=8, framealpha=0.8)
+    ax.legend(loc="best", fontsize=8, framealpha=0.8)
     if title or regime:
         ax.set_title(" | ".join(t for t in (title, regime and f"regime: {regime}") if t), fontsize=10)
     return _save(fig, path)

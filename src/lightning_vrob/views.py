@@ -202,11 +202,11 @@ def swap_views(
     chosen = choose_views(b, len(order), generator, prob_view, sample_prob=sample_prob, view_names=order)
     perm = random_derangement(b, generator)
     out: dict[str, Tensor] = {}
+    rows = torch.arange(b)
     for i, name in enumerate(order):
         x = views[name]
-        idx = perm.to(x.device, non_blocking=True)
-        mask = (chosen == i).to(x.device, non_blocking=True).view(-1, *([1] * (x.ndim - 1)))
-        out[name] = torch.where(mask, x.index_select(0, idx), x)
+        src = torch.where(chosen == i, perm, rows)  # row i takes sample perm[i] where view i was chosen
+        out[name] = x.index_select(0, src.to(x.device, non_blocking=True))  # one gather per view
     return out, chosen, perm
 
 

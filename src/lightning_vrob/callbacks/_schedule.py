@@ -19,6 +19,7 @@ three properties at no cost:
 from __future__ import annotations
 
 import math
+from typing import Any
 
 _MASK64 = (1 << 64) - 1
 
@@ -121,3 +122,19 @@ def validate_int(name: str, value: object, *, minimum: int | None = None) -> int
     if minimum is not None and value < minimum:
         raise ValueError(f"{name}: expected an int >= {minimum}, got {value!r}")
     return int(value)
+
+
+def should_log(trainer: Any) -> bool:
+    """Whether the trainer will write this training step's logged metrics to its loggers.
+
+    True on the steps selected by ``Trainer(log_every_n_steps=...)`` (and under ``fast_dev_run``). The callbacks
+    compute and log their metrics only then: ``self.log`` costs ~0.1-1 ms per call on a CPU, which is
+    measurable against a small model's step, and values logged on other steps would never reach a logger.
+    """
+    if getattr(trainer, "fast_dev_run", False):
+        return True
+    connector = getattr(trainer, "_logger_connector", None)
+    try:
+        return bool(connector.should_update_logs)  # type: ignore[union-attr]
+    except Exception:  # noqa: BLE001 - a private Lightning attribute; log rather than fail if it changes
+        return True

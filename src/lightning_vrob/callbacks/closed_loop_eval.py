@@ -639,9 +639,9 @@ class ClosedLoopEvalCallback(Callback):
             except ValueError:
                 pass  # no corruption pair in the plan: nothing to map
             plot_curves(self.history, eval_dir.parent / "curves.png", title="closed-loop success")
-        self._log_videos(trainer, eval_dir, records, summary["step"])
+        self._log_videos(trainer, records, summary["step"])
 
-    def _log_videos(self, trainer: L.Trainer, eval_dir: Path, records: list[dict[str, Any]], step: int) -> None:
+    def _log_videos(self, trainer: L.Trainer, records: list[dict[str, Any]], step: int) -> None:
         if self._video_episodes <= 0:
             return
         paths: dict[str, list[str]] = {}
@@ -649,11 +649,6 @@ class ClosedLoopEvalCallback(Callback):
             p = rec.get("video_path")
             if p and Path(p).is_file():
                 paths.setdefault(rec["condition"], []).append(str(p))
-        if not paths:
-            found = sorted((eval_dir / "videos").glob("**/*.mp4"))
-            for p in found:
-                cond = next((c for c in self._conditions if c in p.stem.split("-") or p.stem.startswith(c)), "all")
-                paths.setdefault(cond, []).append(str(p))
         for logger in trainer.loggers:
             log_video = getattr(logger, "log_video", None)
             if not callable(log_video):

@@ -54,7 +54,7 @@ from typing_extensions import override
 
 from lightning_vrob.attacks import NORMS, VIEW_SETS, perturbation_norms, pgd, resolve_eps, resolve_target_views
 from lightning_vrob.batch import VIEW_NAMES, replace_views
-from lightning_vrob.callbacks._schedule import StepSchedule, mix_seed, validate_int
+from lightning_vrob.callbacks._schedule import StepSchedule, mix_seed, should_log, validate_int
 
 _SHARDED = ("FSDPStrategy", "DeepSpeedStrategy", "ModelParallelStrategy", "XLAFSDPStrategy")
 _STREAM_ATTACK = 0xA77AC
@@ -149,12 +149,14 @@ class FastATCallback(Callback):
     ``grad / ||grad||_2`` per sample and view (``l2``), each projected onto the view's ``eps``-ball and
     clamped to ``[0, 1]``. See the module docstring for the mechanics (autocast, accumulation, DDP, RNG).
 
-    Logged (on step): ``train/at/active``, ``train/at/eps`` (the ramped budget; per view as
-    ``train/at/eps/<view>`` when budgets differ), ``train/at/adv_loss`` (the training loss on the perturbed
-    batch, free), ``train/at/delta_linf/<view>`` and ``train/at/delta_l2/<view>`` (max and mean per-sample norm
-    of the applied perturbation), ``train/at/clean_loss`` if ``log_clean_loss`` (one extra forward), and the
-    guard's ``train/at/guard_{clean,fgsm,pgd}_loss``, ``train/at/guard_gap`` (= PGD - FGSM loss) and
-    ``train/at/guard_efficiency`` (= (FGSM - clean) / (PGD - clean)).
+    Logged on the steps the trainer writes to its loggers (``Trainer(log_every_n_steps=...)``; nothing is
+    computed for the metrics on the other steps): ``train/at/active``, ``train/at/eps`` (the ramped budget; per
+    view as ``train/at/eps/<view>`` when budgets differ), ``train/at/adv_loss`` (the training loss on the
+    perturbed batch, free), ``train/at/delta_linf/<view>`` and ``train/at/delta_l2/<view>`` (max and mean
+    per-sample norm of the applied perturbation), and ``train/at/clean_loss`` if ``log_clean_loss`` (one extra
+    forward on those steps). The guard writes ``train/at/guard_{clean,fgsm,pgd}_loss``, ``train/at/guard_gap``
+    (= PGD - FGSM loss) and ``train/at/guard_efficiency`` (= (FGSM - clean) / (PGD - clean)) directly to the
+    loggers at its own steps.
 
     Args:
         eps: perturbation budget in ``[0, 1]`` pixel units (default ``1/255``); a float for every attacked view
@@ -174,7 +176,8 @@ class FastATCallback(Callback):
         schedule_offset: the step is adversarial when ``u(schedule_seed, step)`` is in
             ``[schedule_offset, schedule_offset + prob)``.
         model_mode: ``"train"`` (attack in the current mode, BatchNorm statistics restored) or ``"eval"``.
-        log_clean_loss: also compute and log the clean loss (one extra forward without gradient).
+        log_clean_loss: also compute and log the clean loss (one extra forward without gradient, on logging
+            steps only).
         guard_every_n_steps: every N optimiser steps, run a PGD-``guard_steps`` check on the current batch
             (catastrophic-overfitting guard); ``None`` disables it.
         guard_steps: PGD steps of the guard check.
@@ -275,6 +278,7 @@ class FastATCallback(Callback):
         self._batches_seen = 0
         self._generators: dict[torch.device, torch.Generator] = {}
         self._active_batch = False
+        self._log_now = True
         self._guard_done_step = -1
         self.last_guard: dict[str, float] | None = None  # the latest guard measurements (for inspection)
 
@@ -336,11 +340,13 @@ class FastATCallback(Callback):
         bsz = int(views[self.target_views[0]].shape[0])
         active = self.is_active(step)
         eps_now = self.eps_at(step)
-        pl_module.log("train/at/active", float(active), on_step=True, on_epoch=False, batch_size=bsz)
-        pl_module.log("train/at/eps", max(eps_now.values()), on_step=True, on_epoch=False, batch_size=bsz)
-        if len(set(self._eps.values())) > 1:
-            for v, e in eps_now.items():
-                pl_module.log(f"train/at/eps/{v}", e, on_step=True, on_epoch=False, batch_size=bsz)
+        log = self._log_now = should_log(trainer)
+        if log:
+            pl_module.log("train/at/active", float(active), on_step=True, on_epoch=False, batch_size=bsz)
+            pl_module.log("train/at/eps", max(eps_now.values()), on_step=True, on_epoch=False, batch_size=bsz)
+            if len(set(self._eps.values())) > 1:
+                for v, e in eps_now.items():
+                    pl_module.log(f"train/at/eps/{v}", e, on_step=True, on_epoch=False, batch_size=bsz)
         if not active:
             return
         self._active_batch = True
@@ -368,16 +374,17 @@ class FastATCallback(Callback):
                 loss_scale=scale,
             )
             with torch.no_grad():
-                if self.log_clean_loss:
+                if self.log_clean_loss and log:
                     clean_loss = loss_fn(views).detach().float()
                     pl_module.log("train/at/clean_loss", clean_loss, on_step=True, on_epoch=False, batch_size=bsz)
                 if self._guard_due(step):
                     self._run_guard(trainer, pl_module, loss_fn, views, adv, eps_now, counter, scale, bsz)
 
-        for v in self.target_views:
-            linf, l2 = perturbation_norms(views[v], adv[v])
-            pl_module.log(f"train/at/delta_linf/{v}", linf, on_step=True, on_epoch=False, batch_size=bsz)
-            pl_module.log(f"train/at/delta_l2/{v}", l2, on_step=True, on_epoch=False, batch_size=bsz)
+        if log:
+            for v in self.target_views:
+                linf, l2 = perturbation_norms(views[v], adv[v])
+                pl_module.log(f"train/at/delta_linf/{v}", linf, on_step=True, on_epoch=False, batch_size=bsz)
+                pl_module.log(f"train/at/delta_l2/{v}", l2, on_step=True, on_epoch=False, batch_size=bsz)
         batch["views"] = adv
 
     @override
@@ -387,6 +394,8 @@ class FastATCallback(Callback):
         if not self._active_batch:
             return
         self._active_batch = False
+        if not self._log_now:
+            return
         loss = _loss_of(outputs)
         if loss is not None:
             if pl_module.automatic_optimization:  # Lightning divides the returned loss by the accumulation
@@ -434,8 +443,10 @@ class FastATCallback(Callback):
         rise = pgd_loss - clean
         if rise > 1e-12:
             log["guard_efficiency"] = (fgsm - clean) / rise
-        for k, val in log.items():
-            pl_module.log(f"train/at/{k}", val, on_step=True, on_epoch=False, batch_size=bsz)
+        # written straight to the loggers: a guard step need not be one of the trainer's logging steps
+        if trainer.is_global_zero:
+            for logger in trainer.loggers:
+                logger.log_metrics({f"train/at/{k}": v for k, v in log.items()}, step=trainer.global_step)
         self.last_guard = log
         step = trainer.global_step
         eff = log.get("guard_efficiency")

@@ -153,9 +153,10 @@ class ViewRelianceProbe(Callback):
     ``torch.autograd.grad`` w.r.t. the inputs only, and the unwrapped module is called, so no DDP hook fires).
 
     Cost: per probe frame, three forward+backward passes (clean gradient, two attacks) and four forward
-    passes (two attacked, two black-outs), about 13 forward-equivalents; 384 frames cost what a
-    validation epoch of ~5,000 frames costs. Lower ``per_draw``/``draws`` or raise ``every_n_epochs`` to
-    meet a budget; ``val/probe/cost_fraction`` reports the ratio.
+    passes (two attacked, two black-outs). Measured on a CPU with the ``"cnn"`` backbone at 128 px, one probe
+    frame cost as much as 7.2 validation frames: the default 3 x 128 set costs what ~2,800 validation frames
+    cost, so it stays within 5% of a validation epoch of >= ~55k frames. For smaller validation sets lower
+    ``per_draw``/``draws`` or raise ``every_n_epochs``; ``val/probe/cost_fraction`` reports the ratio each time.
 
     Args:
         dataset: the frames to probe: a map-style dataset of sample dicts (the batch contract without the
@@ -167,7 +168,8 @@ class ViewRelianceProbe(Callback):
         alpha: attack step size (None: ``eps``, the paper's setting).
         norm: ``"linf"`` (paper) or ``"l2"``.
         batch_size: frames per forward pass.
-        every_n_epochs: probe at validations of epochs where ``(epoch + 1) % every_n_epochs == 0``.
+        every_n_epochs: during ``fit``, probe at validations of epochs where ``(epoch + 1) % every_n_epochs == 0``
+            (``trainer.validate`` always probes).
         seed: seed of the probe-set draws, the random starts and the loss RNG.
         collate_fn: turns a list of samples into a batch (None: ``torch.utils.data.default_collate``).
 
@@ -232,6 +234,7 @@ class ViewRelianceProbe(Callback):
         # probe set: [(draw, index)] of the whole set, and this rank's cached batches [(batch_id, batch)]
         self._items: list[tuple[int, int]] = []
         self._batches: list[tuple[int, dict[str, Any]]] = []
+        self._built: tuple[int, int] | None = None  # (world_size, global_rank) the shard was built for
         self._t_epoch_start: float | None = None
         self._t_last_batch: float | None = None
         self.history: list[dict[str, float]] = []
@@ -313,6 +316,7 @@ class ViewRelianceProbe(Callback):
             except ValueError as err:
                 raise ValueError(f"dataset: probe batch {b_id} breaks the batch contract: {err}") from err
             self._batches.append((b_id * world + rank, _compact_views(b)))
+        self._built = (world, rank)
 
     @override
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
@@ -323,7 +327,7 @@ class ViewRelianceProbe(Callback):
                 f"{type(pl_module).__name__} has no action_loss(batch): ViewRelianceProbe needs the policy protocol "
                 "(action_loss(batch) -> scalar, differentiable w.r.t. batch['views'])"
             )
-        if not self._batches:
+        if self._built != (max(int(trainer.world_size), 1), int(trainer.global_rank)):
             self._build(trainer)
 
     # ------------------------------------------------------------------------------------------ timing
@@ -344,13 +348,15 @@ class ViewRelianceProbe(Callback):
         self._t_last_batch = time.perf_counter()
 
     def _due(self, trainer: L.Trainer) -> bool:
-        return not trainer.sanity_checking and (trainer.current_epoch + 1) % self._every_n_epochs == 0
+        if trainer.sanity_checking:
+            return False
+        return trainer.state.fn != "fit" or (trainer.current_epoch + 1) % self._every_n_epochs == 0
 
     @override
     def on_validation_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if not self._due(trainer):
             return
-        if not self._batches:  # validate() without fit: setup built nothing only if the set is empty
+        if self._built != (max(int(trainer.world_size), 1), int(trainer.global_rank)):
             self._build(trainer)
         t0 = time.perf_counter()
         sums = self.compute_sums(pl_module, precision_context=trainer.precision_plugin.forward_context)

@@ -31,7 +31,7 @@ from typing_extensions import override
 
 from lightning_vrob.attacks import VIEW_SETS, resolve_target_views
 from lightning_vrob.batch import VIEW_NAMES
-from lightning_vrob.callbacks._schedule import StepSchedule, mix_seed, validate_int, validate_prob
+from lightning_vrob.callbacks._schedule import StepSchedule, mix_seed, should_log, validate_int, validate_prob
 from lightning_vrob.callbacks.fast_at import FastATCallback, views_of
 from lightning_vrob.views import dropout_views, swap_views
 
@@ -42,7 +42,7 @@ MODES = ("swap", "dropout", "noise")
 class ViewSwapCallback(Callback):
     r"""Replace one view per sample by the same view of another sample (or black it out) on a fraction of steps.
 
-    Logged (on step): ``train/swap/active`` (0/1) and, on active steps, ``train/swap/frac_third`` (fraction
+    Logged on the steps the trainer writes to its loggers (``log_every_n_steps``): ``train/swap/active`` (0/1) and, on active steps, ``train/swap/frac_third`` (fraction
     of the batch whose third-person view was replaced) and ``train/swap/frac_samples`` (fraction of the batch
     with a replaced view).
 
@@ -127,7 +127,9 @@ class ViewSwapCallback(Callback):
                 )
                 self._warned_single = True
             active = False
-        pl_module.log("train/swap/active", float(active), on_step=True, on_epoch=False, batch_size=bsz)
+        log = should_log(trainer)
+        if log:
+            pl_module.log("train/swap/active", float(active), on_step=True, on_epoch=False, batch_size=bsz)
         if not active:
             return
         device = views[VIEW_NAMES[0]].device
@@ -140,10 +142,11 @@ class ViewSwapCallback(Callback):
             fill = "black" if self.mode == "dropout" else "noise"
             new, chosen = dropout_views(views, gen, weights, sample_prob=self.sample_prob, fill=fill)
         batch["views"] = new
-        frac_third = float((chosen == 0).sum()) / bsz
-        frac_samples = float((chosen >= 0).sum()) / bsz
-        pl_module.log("train/swap/frac_third", frac_third, on_step=True, on_epoch=False, batch_size=bsz)
-        pl_module.log("train/swap/frac_samples", frac_samples, on_step=True, on_epoch=False, batch_size=bsz)
+        if log:
+            frac_third = float((chosen == 0).sum()) / bsz
+            frac_samples = float((chosen >= 0).sum()) / bsz
+            pl_module.log("train/swap/frac_third", frac_third, on_step=True, on_epoch=False, batch_size=bsz)
+            pl_module.log("train/swap/frac_samples", frac_samples, on_step=True, on_epoch=False, batch_size=bsz)
 
     @override
     def state_dict(self) -> dict[str, Any]:

@@ -643,7 +643,7 @@ class ExpertReplayPolicy:
     def __init__(self, actions: dict[str, np.ndarray], chunk: int = 8) -> None:
         if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
             raise ValueError(f"chunk: expected an int >= 1, got {chunk!r}")
-        self.actions = {k: np.asarray(v, dtype=np.float32).reshape(-1, 7) for k, v in actions.items()}
+        self.actions = {k: np.asarray(v, dtype=np.float64).reshape(-1, 7) for k, v in actions.items()}
         self.chunk = chunk
         self._contexts: list[Any] = []
         self.calls = 0
@@ -658,7 +658,7 @@ class ExpertReplayPolicy:
                 "it only works inside lightning_vrob.sim.rollout.run_episodes"
             )
         self.calls += 1
-        out = np.tile(WAIT_ACTION.astype(np.float32), (len(instruction), self.chunk, 1))
+        out = np.tile(WAIT_ACTION, (len(instruction), self.chunk, 1))
         for row, ctx in enumerate(self._contexts):
             seq = self.actions[ctx.spec.key]
             part = seq[ctx.step : ctx.step + self.chunk]

@@ -626,7 +626,8 @@ def _call_policy(policy: Any, views: dict[str, Any], instructions: list[str], pr
 
     with torch.no_grad():
         out = policy.predict_action_chunk(views, instructions, proprio)
-    arr = out.detach().float().cpu().numpy() if isinstance(out, torch.Tensor) else np.asarray(out, dtype=np.float32)
+    # float64 end to end: a float32 round trip would perturb replayed action sequences
+    arr = out.detach().cpu().double().numpy() if isinstance(out, torch.Tensor) else np.asarray(out, dtype=np.float64)
     if arr.ndim == 2:
         arr = arr[:, None, :]
     if arr.ndim != 3 or arr.shape[0] != batch or arr.shape[2] != 7 or arr.shape[1] < 1:

@@ -1,0 +1,78 @@
+"""Simulation: LIBERO/robosuite env adapters, the scripted expert and the batched rollout runner.
+
+Importing this package is cheap (numpy only); LIBERO, robosuite and MuJoCo are imported when the first env is
+built, and ``MUJOCO_GL`` is set to a headless backend (``egl``, else ``osmesa``) if the user did not set it.
+
+- :func:`make_env` / :class:`SimEnv`: one task, fixed init states, 10 wait steps, per-suite step limits,
+  ``third``/``wrist`` frames rendered on demand and upright.
+- :class:`WaypointExpert` / :func:`run_expert`: privileged-state pick-and-place demonstrations.
+- :func:`run_episodes` / :class:`EpisodeSpec` / :class:`EpisodeResult`: closed-loop evaluation in subprocess
+  workers with batched policy calls, JSONL results, resume, crash recovery and videos.
+- ``lightning_vrob.sim.shifts``: the seven env-shift axes (``make_shift``).
+"""
+
+from lightning_vrob.sim.envs import (
+    DEFAULT_CAMERAS,
+    LIBERO_SUITES,
+    NUM_WAIT_STEPS,
+    SUITE_MAX_STEPS,
+    WAIT_ACTION,
+    SimEnv,
+    TaskInfo,
+    libero_init_states,
+    make_env,
+    num_tasks,
+    register_suite,
+    task_info,
+)
+from lightning_vrob.sim.expert import (
+    ExpertEpisode,
+    ExpertReplayPolicy,
+    UnsupportedTaskError,
+    WaypointExpert,
+    record_expert_actions,
+    run_expert,
+)
+from lightning_vrob.sim.rollout import (
+    SHIFT_CONDITIONS,
+    ChunkedEpisodeEnv,
+    EpisodeResult,
+    EpisodeSpec,
+    RolloutContext,
+    RolloutStats,
+    load_results,
+    run_episodes,
+    success_rate,
+    summarize,
+)
+
+__all__ = [
+    "DEFAULT_CAMERAS",
+    "LIBERO_SUITES",
+    "NUM_WAIT_STEPS",
+    "SHIFT_CONDITIONS",
+    "SUITE_MAX_STEPS",
+    "WAIT_ACTION",
+    "ChunkedEpisodeEnv",
+    "EpisodeResult",
+    "EpisodeSpec",
+    "ExpertEpisode",
+    "ExpertReplayPolicy",
+    "RolloutContext",
+    "RolloutStats",
+    "SimEnv",
+    "TaskInfo",
+    "UnsupportedTaskError",
+    "WaypointExpert",
+    "libero_init_states",
+    "load_results",
+    "make_env",
+    "num_tasks",
+    "record_expert_actions",
+    "register_suite",
+    "run_episodes",
+    "run_expert",
+    "success_rate",
+    "summarize",
+    "task_info",
+]
