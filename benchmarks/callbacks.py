@@ -1,12 +1,11 @@
 """Step time of clean training vs FastATCallback vs ViewSwapCallback, side by side in one run.
 
-For each model the variants are timed in interleaved rounds (clean, FastAT, ViewSwap, ...) under
-a real ``Trainer`` (the order rotates from round to round and one untimed fit per variant warms up first), so
-background load affects all of them alike; the reported number is the median over all timed steps of the interval
-from the first callback's ``on_train_batch_start`` (before the attack) to ``on_train_batch_end`` (after the
-optimiser step). Warm-up steps of each fit are discarded. FastAT and ViewSwap run on every step (``prob=1``, the
-worst case); the paper's AT+Swap recipe (AT on 75% of the steps, Swap on 25%) is reported as the amortised
-``0.75 * FastAT + 0.25 * ViewSwap``.
+For each model the variants alternate step by step inside one ``Trainer.fit`` (clean, FastAT, ViewSwap, then
+the next cycle in rotated order), so the background load of a shared machine hits all of them alike; the
+reported number is the median over each variant's steps of the interval from ``on_train_batch_start`` (before
+the attack) to ``on_train_batch_end`` (after the optimiser step). The first cycles are discarded as warm-up.
+FastAT and ViewSwap run on every one of their steps (``prob=1``, the worst case); the paper's AT+Swap recipe (AT
+on 75% of the steps, Swap on 25%) is reported as the amortised ``0.75 * FastAT + 0.25 * ViewSwap``.
 
 Targets: FastAT <= 2.05x clean (one extra forward plus an input-only backward is the floor), ViewSwap <= 1.02x.
 
@@ -44,23 +43,46 @@ from lightning_vrob.callbacks.view_swap import ViewSwapCallback  # noqa: E402
 VARIANTS = ("clean", "FastAT", "ViewSwap")
 
 
-class StepTimer(Callback):
-    """Wall time from ``on_train_batch_start`` to ``on_train_batch_end`` (put it first in the callback list)."""
+class Alternate(Callback):
+    """Runs the callbacks of one variant per training step, cycling through the variants, and times each step.
 
-    def __init__(self, warmup: int) -> None:
+    Cycle ``c`` visits the variants in an order rotated by ``c``; the first ``warmup`` cycles are not recorded.
+    The timed interval is this callback's ``on_train_batch_start`` to its ``on_train_batch_end``: the variant's
+    own hooks run inside it, then the training step, backward and optimiser step.
+    """
+
+    def __init__(self, variants: dict[str, list[Callback]], warmup: int) -> None:
+        self.variants = variants
+        self.names = list(variants)
         self.warmup = warmup
-        self.times: list[float] = []
+        self.times: dict[str, list[float]] = {n: [] for n in self.names}
+        self._k = 0
         self._t0 = 0.0
-        self._n = 0
+        self._current = self.names[0]
+
+    def _name(self) -> str:
+        n = len(self.names)
+        cycle, pos = divmod(self._k, n)
+        return self.names[(pos + cycle) % n]
+
+    def setup(self, trainer, pl_module, stage):  # type: ignore[override]
+        for cbs in self.variants.values():
+            for cb in cbs:
+                cb.setup(trainer, pl_module, stage)
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):  # type: ignore[override]
+        self._current = self._name()
         self._t0 = time.perf_counter()
+        for cb in self.variants[self._current]:
+            cb.on_train_batch_start(trainer, pl_module, batch, batch_idx)
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):  # type: ignore[override]
         dt = time.perf_counter() - self._t0
-        self._n += 1
-        if self._n > self.warmup:
-            self.times.append(dt)
+        for cb in self.variants[self._current]:
+            cb.on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)
+        if self._k >= self.warmup * len(self.names):
+            self.times[self._current].append(dt)
+        self._k += 1
 
 
 class FixedBatches(Dataset):
@@ -121,31 +143,22 @@ def run_backbone(name: str, args: argparse.Namespace) -> dict[str, Any]:
     model, layout = build_model(name, args.image_size)
     build_s = time.perf_counter() - t0
     sample = make_sample(args.image_size, **layout)
-    loader = DataLoader(FixedBatches(sample, args.batch_size * (args.steps + args.warmup)), batch_size=args.batch_size)
-    times: dict[str, list[float]] = {v: [] for v in VARIANTS}
-
-    def fit(variant: str, steps: int, warmup: int) -> list[float]:
-        timer = StepTimer(warmup)
-        trainer = L.Trainer(
-            accelerator="cpu",
-            devices=1,
-            max_steps=steps + warmup,
-            logger=False,
-            enable_checkpointing=False,
-            enable_progress_bar=False,
-            enable_model_summary=False,
-            num_sanity_val_steps=0,
-            callbacks=[timer, *callbacks_for(variant)],
-        )
-        trainer.fit(model, loader)
-        return timer.times
-
-    for variant in VARIANTS:  # untimed warm-up of every code path
-        fit(variant, 1, args.warmup)
-    for r in range(args.rounds):
-        order = VARIANTS[r % len(VARIANTS) :] + VARIANTS[: r % len(VARIANTS)]
-        for variant in order:
-            times[variant].extend(fit(variant, args.steps, args.warmup))
+    n_batches = (args.steps + args.warmup) * len(VARIANTS)
+    loader = DataLoader(FixedBatches(sample, args.batch_size * n_batches), batch_size=args.batch_size)
+    alt = Alternate({v: callbacks_for(v) for v in VARIANTS}, args.warmup)
+    trainer = L.Trainer(
+        accelerator="cpu",
+        devices=1,
+        max_steps=(args.steps + args.warmup) * len(VARIANTS),
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        callbacks=[alt],
+    )
+    trainer.fit(model, loader)
+    times = alt.times
     med = {v: statistics.median(t) for v, t in times.items()}
     n_params = sum(p.numel() for p in model.parameters())
     n_train = sum(p.numel() for p in model.parameters() if p.requires_grad)
@@ -175,9 +188,8 @@ def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     )
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--steps", type=int, default=8, help="timed steps per fit")
-    p.add_argument("--warmup", type=int, default=2, help="discarded steps at the start of each fit")
-    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds over the variants")
+    p.add_argument("--steps", type=int, default=30, help="timed steps per variant")
+    p.add_argument("--warmup", type=int, default=3, help="discarded cycles (one step of each variant) at the start")
     p.add_argument("--threads", type=int, default=int(os.environ.get("OMP_NUM_THREADS", "1")))
     p.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = p.parse_args(argv)

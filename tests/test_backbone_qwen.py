@@ -158,7 +158,24 @@ def test_linear_patch_embed_equals_conv3d(backbone):
     (g_conv,) = torch.autograd.grad(conv.square().sum(), rows)
     assert (lin - conv).abs().max() < 1e-5
     assert (g_lin - g_conv).abs().max() < 1e-4
+    # a still image: the processor's two identical temporal frames, or one frame with the kernel summed over time
+    frame = torch.randn(96, 3, 1, 16, 16)
+    full = frame.expand(-1, 3, 2, 16, 16).reshape(96, -1)
+    assert (pe(frame.reshape(96, -1)) - pe.proj(full.view(-1, 3, 2, 16, 16)).view(96, -1)).abs().max() < 1e-5
     assert "model.visual.patch_embed.proj.weight" in backbone.state_dict()
+    with pytest.raises(ValueError, match="pixel_values"):
+        pe(torch.randn(4, 100))
+
+
+def test_linear_patch_embed_forward_equals_conv3d_forward(tok):
+    views = _views(2, size=64, seed=3)
+    outs = []
+    for linear in (True, False):
+        bb = build_tiny_backbone(num_queries=4, image_size=64, tokenizer=tok, linear_patch_embed=linear, seed=7)
+        assert isinstance(bb.model.visual.patch_embed, LinearPatchEmbed) == linear
+        with torch.no_grad():
+            outs.append(bb(views, INSTRUCTIONS[:2]))
+    assert (outs[0] - outs[1]).abs().max() < 1e-5
 
 
 def test_qwen3_vl_tiny_forward(tok):

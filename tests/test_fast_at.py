@@ -257,7 +257,9 @@ def test_logged_metrics() -> None:
     _, trainer = fit([FastATCallback(eps=EPS)], max_steps=1, log_every_n_steps=1)
     assert "train/at/clean_loss" not in trainer.callback_metrics and "train/at/eps" in trainer.callback_metrics
     # nothing is computed or logged on steps the trainer does not log
-    model, trainer = fit([FastATCallback(eps=EPS, ramp_steps=0, log_clean_loss=True)], max_steps=3, log_every_n_steps=100)
+    model, trainer = fit(
+        [FastATCallback(eps=EPS, ramp_steps=0, log_clean_loss=True)], max_steps=3, log_every_n_steps=100
+    )
     assert not any(k.startswith("train/at/") for k in trainer.callback_metrics)
     assert model.loss_calls == 2 * 3  # attack + training step, no clean-loss forward
 
@@ -268,7 +270,7 @@ def test_guard_logs_and_warns(tmp_path: Path) -> None:
     cb = FastATCallback(eps=EPS, alpha=EPS / 4, ramp_steps=0, guard_every_n_steps=2, guard_steps=5, guard_ratio=1.0)
     csv = CSVLogger(tmp_path, name="run", version=0)
     with pytest.warns(UserWarning, match="catastrophic overfitting suspected"):
-        model, _ = fit([cb], max_steps=3, accumulate_grad_batches=2, n=24, logger=csv)
+        model, _ = fit([cb], max_steps=3, accumulate_grad_batches=2, n=24, logger=csv, log_every_n_steps=1)
     assert cb.last_guard is not None
     g = cb.last_guard
     assert g["guard_pgd_loss"] > g["guard_clean_loss"]
@@ -280,6 +282,21 @@ def test_guard_logs_and_warns(tmp_path: Path) -> None:
     assert "train/at/guard_gap" in header and "train/at/guard_efficiency" in header
     col = header.index("train/at/guard_gap")
     assert sum(1 for r in rows[1:] if r.split(",")[col] != "") == 2
+    # with prob < 1 the check runs at the first adversarial step from each multiple of N on
+    sparse = FastATCallback(eps=EPS, ramp_steps=0, prob=0.5, schedule_seed=1, guard_every_n_steps=4, guard_ratio=0.0)
+    active = [sparse.is_active(t) for t in range(12)]
+    assert not active[0]  # a multiple of N that is not adversarial: the check moves to the next active step
+    expected = sorted({next(t for t in range(m, 12) if active[t]) for m in (0, 4, 8) if any(active[m:])})
+    seen: list[int] = []
+    real_run_guard = sparse._run_guard
+
+    def spy(trainer: L.Trainer, *args: Any) -> None:
+        seen.append(trainer.global_step)
+        real_run_guard(trainer, *args)
+
+    sparse._run_guard = spy  # type: ignore[method-assign]
+    fit([sparse], max_steps=12, n=48)
+    assert seen == expected and len(seen) >= 2
     quiet = FastATCallback(eps=EPS, ramp_steps=0, guard_every_n_steps=1, guard_steps=5, guard_ratio=0.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
@@ -336,8 +353,8 @@ def test_state_dict_defaults() -> None:
     cb = FastATCallback(seed=3)
     cb.load_state_dict({})  # an old checkpoint without our keys
     assert cb.state_dict()["batches_seen"] == 0 and cb.seed == 3
-    cb.load_state_dict({"batches_seen": 7, "seed": 5})
-    assert cb.state_dict() == {"version": 1, "batches_seen": 7, "seed": 5}
+    cb.load_state_dict({"batches_seen": 7, "seed": 5, "guard_next": 20})
+    assert cb.state_dict() == {"version": 1, "batches_seen": 7, "seed": 5, "guard_next": 20}
 
 
 # ---------------------------------------------------------------------------------------------------- DDP

@@ -70,13 +70,18 @@ def test_no_stale_frames_after_another_env_is_garbage_collected():
     first.render()
     second = make_env("libero_object", 2, image_size=64)
     second.reset(0)
-    a = second.render()
+    second.render()
     del first  # never closed: its render context is freed by the GC, which used to detach `second`'s context
     gc.collect()
+    a = second.render()
     for _ in range(6):
         second.step(MOVE_DOWN)
+    t0 = time.perf_counter()
     b = second.render()
+    dt = time.perf_counter() - t0
     second.close()
+    # without the guard the two renders came back ~0.4 ms each and identical (mean |diff| 0.04)
+    assert dt > 1e-3
     assert np.abs(b["wrist"].astype(int) - a["wrist"]).mean() > 2.0
 
 

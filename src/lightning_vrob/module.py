@@ -28,6 +28,7 @@ from lightning_vrob.heads import build_head
 
 TINY_QWEN = "tiny-qwen3.5"
 SMALL_CNN = "cnn"
+MOBILENET = "mobilenet"
 
 
 def build_backbone(
@@ -47,7 +48,8 @@ def build_backbone(
 
     Args:
         name: ``"tiny-qwen3.5"`` (random tiny Qwen3.5 built offline with the real tokenizer), ``"cnn"``
-            (:class:`~lightning_vrob.backbones.cnn.SmallCNNBackbone`), or a local path / hub id of a
+            (:class:`~lightning_vrob.backbones.cnn.SmallCNNBackbone`), ``"mobilenet"`` (ImageNet-pretrained
+            MobileNetV2 pair, :class:`~lightning_vrob.backbones.mobilenet.MobileNetBackbone`), or a local path / hub id of a
             Qwen3.5, Qwen3-VL or PaliGemma checkpoint.
 
     Returns:
@@ -57,6 +59,10 @@ def build_backbone(
         from lightning_vrob.backbones.cnn import SmallCNNBackbone
 
         return SmallCNNBackbone(hidden_size=hidden_size or 128, num_queries=num_queries, image_size=image_size), []
+    if name == MOBILENET:
+        from lightning_vrob.backbones.mobilenet import MobileNetBackbone
+
+        return MobileNetBackbone(hidden_size=hidden_size or 128, num_queries=num_queries, image_size=image_size), []
     if name == TINY_QWEN:
         from lightning_vrob.backbones.tiny import build_tiny_backbone
 

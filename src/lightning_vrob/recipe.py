@@ -196,9 +196,10 @@ class ProbeConfig:
         per_draw: frames per draw (paper: 128).
         eps: l_inf budget of the one-step per-view attack (paper: 2/255).
         batch_size: probe batch size.
-        alarm: add a CollapseAlarm on the probe's gradient share.
-        alarm_threshold: alarm when one view's gradient share exceeds this.
+        alarm: add a CollapseAlarm on the probe's gradient share and black-out loss share.
+        alarm_threshold: alarm when one view's share exceeds this (the band is [1 - t, t]).
         alarm_patience: for this many consecutive validations.
+        alarm_action: ``warn``, ``stop`` training, or ``swap`` (raise the View Swap probability).
     """
 
     enabled: bool = True
@@ -209,6 +210,7 @@ class ProbeConfig:
     alarm: bool = False
     alarm_threshold: float = 0.8
     alarm_patience: int = 3
+    alarm_action: Literal["warn", "stop", "swap"] = "warn"
 
 
 @dataclass
@@ -326,18 +328,27 @@ def build_callbacks(
         if probe.alarm:
             from lightning_vrob.callbacks import CollapseAlarm
 
-            cbs.append(CollapseAlarm(threshold=probe.alarm_threshold, patience=probe.alarm_patience))
+            cbs.append(
+                CollapseAlarm(
+                    low=1.0 - probe.alarm_threshold,
+                    high=probe.alarm_threshold,
+                    patience=probe.alarm_patience,
+                    action=probe.alarm_action,
+                )
+            )
     if rollout.enabled:
         cbs.append(
             ClosedLoopEvalCallback(
                 suites=rollout.suites,
-                tasks=rollout.tasks,
+                task_ids=rollout.tasks if rollout.tasks is not None else tuple(range(10)),
                 init_states=rollout.init_states,
                 conditions=rollout.conditions,
+                every_n_epochs=None,
+                every_n_steps=train.val_every_n_steps * rollout.every_n_validations,
                 num_workers=rollout.num_workers,
-                image_size=rollout.frame_size,
                 video_episodes=rollout.video_episodes,
-                every_n_validations=rollout.every_n_validations,
+                seed=train.seed,
+                runner_kwargs={"image_size": rollout.frame_size},
             )
         )
     cbs.append(

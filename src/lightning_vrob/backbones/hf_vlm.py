@@ -22,7 +22,8 @@ and the Gated-DeltaNet layers; left padding is supported too).
 
 The vision patch embedding is a ``Conv3d`` with stride = kernel; :class:`LinearPatchEmbed` computes it as one
 ``F.linear`` with the flattened kernel (same result, same parameter names), whose input gradient is far cheaper on
-CPU than the Conv3d's (the attack's cost).
+CPU than the Conv3d's (the attack's cost); :meth:`HFVLMBackbone.forward` also skips the processor's duplicated
+temporal frame (kernel summed over time instead), which halves that matrix multiply.
 """
 
 from __future__ import annotations
@@ -198,11 +199,17 @@ class LinearPatchEmbed(nn.Module):
     """Qwen's ``Conv3d`` patch embedding computed as one matrix multiply (mathematically identical).
 
     The Conv3d has stride = kernel over exactly one ``(C, T, P, P)`` patch per row of ``pixel_values``, so it is
-    ``F.linear(rows, weight.flatten(1), bias)``. The original ``proj`` module is kept (same state-dict keys, so
-    checkpoints load either way); if something wraps it (a LoRA on the conv), the wrapped module is called instead.
+    ``F.linear(rows, weight.flatten(1), bias)``. It also accepts *temporally folded* rows ``(rows, C*P*P)`` of a
+    still image (the processor's T identical copies left out): the conv of T equal frames is the conv of one frame
+    with the kernel summed over T, which halves the largest matrix multiply of the vision tower and its input
+    gradient. The original ``proj`` module is kept (same state-dict keys, so checkpoints load either way); if
+    something wraps it (a LoRA on the conv), the wrapped module is called instead.
 
     Args:
         patch_embed: the model's ``visual.patch_embed`` (``Qwen3_5VisionPatchEmbed`` / ``Qwen3VLVisionPatchEmbed``).
+
+    Raises:
+        TypeError: ``patch_embed.proj`` is not a Conv3d with stride equal to its kernel.
     """
 
     def __init__(self, patch_embed: nn.Module) -> None:
@@ -215,15 +222,30 @@ class LinearPatchEmbed(nn.Module):
         self.embed_dim = proj.out_channels
         self.temporal_patch_size, self.patch_size = int(proj.kernel_size[0]), int(proj.kernel_size[1])
 
+    @property
+    def folded_width(self) -> int:
+        """Row width of temporally folded input, ``C * P * P``."""
+        return self.in_channels * self.patch_size * self.patch_size
+
     def forward(self, hidden_states: Tensor) -> Tensor:
-        """``(rows, C*T*P*P)`` pixel rows -> ``(rows, embed_dim)`` patch embeddings."""
+        """``(rows, C*T*P*P)`` or folded ``(rows, C*P*P)`` pixel rows -> ``(rows, embed_dim)`` patch embeddings."""
+        c, t, p = self.in_channels, self.temporal_patch_size, self.patch_size
+        width = hidden_states.shape[-1]
+        if width not in (c * t * p * p, c * p * p):
+            raise ValueError(
+                f"pixel_values: expected rows of {c * t * p * p} (or folded {c * p * p}) values, got {width}"
+            )
+        folded = width == c * p * p and t > 1
         proj = self.proj
         if isinstance(proj, nn.Conv3d):
             weight = proj.weight
-            rows = hidden_states.reshape(-1, weight[0].numel()).to(weight.dtype)
-            return F.linear(rows, weight.reshape(weight.shape[0], -1), proj.bias)
-        cube = hidden_states.view(-1, self.in_channels, self.temporal_patch_size, self.patch_size, self.patch_size)
+            kernel = weight.sum(dim=2) if folded else weight
+            return F.linear(hidden_states.to(weight.dtype), kernel.reshape(weight.shape[0], -1), proj.bias)
         dtype = next(proj.parameters()).dtype
+        if folded:
+            cube = hidden_states.view(-1, c, 1, p, p).expand(-1, c, t, p, p)
+        else:
+            cube = hidden_states.view(-1, c, t, p, p)
         return proj(cube.to(dtype)).view(-1, self.embed_dim)
 
 
@@ -505,11 +527,13 @@ class HFVLMBackbone(nn.Module):
         """``<|image_pad|>`` positions per view."""
         return self.image_spec.num_tokens
 
-    def preprocess(self, views: Mapping[str, Tensor]) -> tuple[Tensor, Tensor]:
+    def preprocess(self, views: Mapping[str, Tensor], *, fold_temporal: bool = False) -> tuple[Tensor, Tensor]:
         """Raw views -> (``pixel_values``, ``image_grid_thw``) exactly as the HF image processor lays them out.
 
         Args:
             views: ``{"third": (B,3,H,W), "wrist": (B,3,H,W)}`` float in [0, 1] (H, W may differ per view).
+            fold_temporal: leave out the processor's temporal copies (rows of ``3 * P * P``), which only
+                :class:`LinearPatchEmbed` accepts; :meth:`forward` uses this.
 
         Returns:
             ``pixel_values`` ``(2B * grid**2, 3 * T * P * P)`` float32 (images ordered sample 0 third, sample 0
@@ -521,7 +545,8 @@ class HFVLMBackbone(nn.Module):
         x = torch.stack(resized, dim=1).flatten(0, 1)  # (2B, 3, S, S), per-sample view order
         mean, std = self._mean.to(x.device), self._std.to(x.device)
         x = (x - mean) / std
-        pixel_values = patchify(x, spec.patch_size, spec.temporal_patch_size, spec.merge_size)
+        temporal = 1 if fold_temporal else spec.temporal_patch_size
+        pixel_values = patchify(x, spec.patch_size, temporal, spec.merge_size)
         grid = torch.tensor([[1, spec.grid, spec.grid]], dtype=torch.long, device=x.device).expand(x.shape[0], 3)
         return pixel_values, grid.contiguous()
 
@@ -584,7 +609,8 @@ class HFVLMBackbone(nn.Module):
         """
         b = self._check_inputs(views, instruction)
         device = self.queries.device
-        pixel_values, grid_thw = self.preprocess({k: views[k].to(device) for k in VIEW_NAMES})
+        fold = isinstance(self.model.visual.patch_embed, LinearPatchEmbed)
+        pixel_values, grid_thw = self.preprocess({k: views[k].to(device) for k in VIEW_NAMES}, fold_temporal=fold)
         text = self.build_text_inputs(instruction)
         # M-RoPE positions from the model's own routine, on CPU (it loops in Python), then moved once.
         cpu_grid = torch.tensor([[1, self.image_spec.grid, self.image_spec.grid]]).expand(grid_thw.shape[0], 3)

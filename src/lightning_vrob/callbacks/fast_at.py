@@ -178,8 +178,9 @@ class FastATCallback(Callback):
         model_mode: ``"train"`` (attack in the current mode, BatchNorm statistics restored) or ``"eval"``.
         log_clean_loss: also compute and log the clean loss (one extra forward without gradient, on logging
             steps only).
-        guard_every_n_steps: every N optimiser steps, run a PGD-``guard_steps`` check on the current batch
-            (catastrophic-overfitting guard); ``None`` disables it.
+        guard_every_n_steps: every N optimiser steps (at the first adversarial step from each multiple of N on),
+            run a PGD-``guard_steps`` check on the current batch (catastrophic-overfitting guard); ``None``
+            disables it.
         guard_steps: PGD steps of the guard check.
         guard_ratio: warn when FGSM reaches less than this fraction of the PGD loss increase over the clean
             loss (catastrophic overfitting: the single step no longer finds the adversarial direction).
@@ -279,7 +280,7 @@ class FastATCallback(Callback):
         self._generators: dict[torch.device, torch.Generator] = {}
         self._active_batch = False
         self._log_now = True
-        self._guard_done_step = -1
+        self._guard_next_step = 0
         self.last_guard: dict[str, float] | None = None  # the latest guard measurements (for inspection)
 
     @property
@@ -406,8 +407,8 @@ class FastATCallback(Callback):
     # ------------------------------------------------------------------------------------------- guard
 
     def _guard_due(self, step: int) -> bool:
-        n = self.guard_every_n_steps
-        return n is not None and step % n == 0 and step != self._guard_done_step
+        """Due at the first adversarial micro-batch at or after each multiple of ``guard_every_n_steps``."""
+        return self.guard_every_n_steps is not None and step >= self._guard_next_step
 
     def _run_guard(
         self,
@@ -422,7 +423,8 @@ class FastATCallback(Callback):
         bsz: int,
     ) -> None:
         """PGD-k check on the current batch vs the FGSM perturbation just computed (rank-local)."""
-        self._guard_done_step = trainer.global_step
+        assert self.guard_every_n_steps is not None
+        self._guard_next_step = (trainer.global_step // self.guard_every_n_steps + 1) * self.guard_every_n_steps
         device = views[self.target_views[0]].device
         gen = self._generator(device, trainer.global_rank, counter, _STREAM_GUARD)
         clean = float(loss_fn(views))
@@ -462,12 +464,18 @@ class FastATCallback(Callback):
 
     @override
     def state_dict(self) -> dict[str, Any]:
-        return {"version": 1, "batches_seen": self._batches_seen, "seed": self.seed}
+        return {
+            "version": 1,
+            "batches_seen": self._batches_seen,
+            "seed": self.seed,
+            "guard_next": self._guard_next_step,
+        }
 
     @override
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self._batches_seen = int(state_dict.get("batches_seen", 0))
         self.seed = int(state_dict.get("seed", self.seed))
+        self._guard_next_step = int(state_dict.get("guard_next", 0))
 
     def __repr__(self) -> str:
         return (

@@ -16,7 +16,9 @@ in its ``state_dict`` (resumed runs reproduce the swaps). The cost is two batche
 
 Composition with Fast-AT, the paper's SFT->AT+Swap (AT on 75% of steps, Swap on 25%, mutually exclusive):
 give both callbacks the same ``schedule_seed`` and disjoint windows, i.e. ``FastATCallback(prob=0.75)`` and
-``ViewSwapCallback(prob=0.25, schedule_offset=0.75)``, or use :func:`at_plus_swap`.
+``ViewSwapCallback(prob=0.25, schedule_offset=0.75)``, or use :func:`at_plus_swap`. With overlapping windows
+both act on the same steps, in the order of the Trainer's callback list (ViewSwap first = attack the swapped
+views).
 """
 
 from __future__ import annotations

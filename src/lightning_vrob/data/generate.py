@@ -419,10 +419,6 @@ def generate_task(
     report.failures = {i: r.get("error", "") for i, r in sorted(attempts.items()) if not r.get("success")}
     report.path = str(task_file) if task_file.exists() else ""
     report.wall_s = time.perf_counter() - t0
-    if parts_dir.exists() and not any(parts_dir.glob("init_*.hdf5")) and report.kept >= episodes:
-        shutil.rmtree(parts_dir, ignore_errors=True)
-        with contextlib.suppress(OSError):
-            (out / _PARTS).rmdir()
     return report
 
 

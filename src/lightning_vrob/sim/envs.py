@@ -299,6 +299,8 @@ class SimEnv:
     def _open(self) -> None:
         self.raw_env = self._build()
         sim = self.raw_env.sim
+        if getattr(self.raw_env, "_vrob_deferred_renderer", False):
+            _attach_offscreen_renderer(self.raw_env, msaa=not self.fast_render)
         missing = [c for c in self.cameras.values() if c not in _camera_names(sim.model)]
         if missing:
             names = _camera_names(sim.model)
@@ -640,6 +642,23 @@ class SimEnv:
         return f"{type(self).__name__}({self.info.suite!r}, task_id={self.info.task_id}, name={self.info.name!r})"
 
 
+def _attach_offscreen_renderer(raw_env: Any, *, msaa: bool) -> None:
+    """Create the offscreen render context of an env built with ``has_offscreen_renderer=False``.
+
+    Setting ``offsamples`` before the MuJoCo render context exists avoids building it twice (each build uploads
+    the scene's meshes and 143 MB of textures: ~1.7 s on LIBERO scenes).
+    """
+    from robosuite.utils.binding_utils import MjRenderContextOffscreen
+
+    sim = raw_env.sim
+    sim.model.vis.quality.offsamples = 4 if msaa else 0
+    MjRenderContextOffscreen(sim, device_id=getattr(raw_env, "render_gpu_device_id", -1))
+    raw_env.has_offscreen_renderer = True  # robosuite's reset keeps (and configures) the context from now on
+    rc = sim._render_context_offscreen
+    rc.vopt.geomgroup[0] = 1 if getattr(raw_env, "render_collision_mesh", False) else 0
+    rc.vopt.geomgroup[1] = 1 if getattr(raw_env, "render_visual_mesh", True) else 0
+
+
 _LIVE_ENVS: weakref.WeakSet[SimEnv] = weakref.WeakSet()
 _EXIT_HOOK = False
 
@@ -712,7 +731,7 @@ def make_libero_env(
             bddl_file_name=info.bddl_file,
             use_camera_obs=False,
             has_renderer=False,
-            has_offscreen_renderer=bool(render),
+            has_offscreen_renderer=False,  # attached after construction, with MSAA already set (see SimEnv)
             camera_heights=image_size,
             camera_widths=image_size,
             hard_reset=False,
@@ -720,6 +739,7 @@ def make_libero_env(
             horizon=100_000,
         )
         del envs
+        wrapper.env._vrob_deferred_renderer = bool(render)
         return wrapper.env
 
     return SimEnv(

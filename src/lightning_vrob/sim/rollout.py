@@ -509,7 +509,13 @@ class _Pool:
     def __init__(self, n: int, env_kwargs: dict[str, Any], video_fps: int, context: str) -> None:
         from gymnasium.vector.utils import create_shared_memory, read_from_shared_memory
 
-        self.ctx = mp.get_context(context)
+        if context == "forkserver":
+            # workers fork from a server that has imported the simulator stack once: a (re)started worker is up in
+            # ~0.1 s instead of re-importing torch, robosuite and LIBERO (~4 s); no GL context exists in the server
+            self.ctx = mp.get_context("forkserver")
+            self.ctx.set_forkserver_preload(["lightning_vrob.sim.rollout", "lightning_vrob.sim.envs", "libero.libero.envs"])
+        else:
+            self.ctx = mp.get_context(context)
         self.env_kwargs = env_kwargs
         self.video_fps = video_fps
         space = ChunkedEpisodeEnv(**env_kwargs).observation_space
@@ -654,7 +660,7 @@ def run_episodes(
     show_progress: bool = False,
     on_result: Callable[[EpisodeResult], None] | None = None,
     stats: RolloutStats | None = None,
-    context: str = "spawn",
+    context: str | None = None,
 ) -> list[EpisodeResult]:
     """Run episodes in subprocess workers with batched policy calls; see the module docstring.
 
@@ -676,7 +682,8 @@ def run_episodes(
         show_progress: tqdm bar with the running success rate.
         on_result: called with each new result (in completion order).
         stats: filled with run counters.
-        context: multiprocessing start method (``spawn``; ``forkserver`` also works).
+        context: multiprocessing start method: None picks ``forkserver`` (with the simulator modules preloaded)
+            where available, else ``spawn``. ``fork`` is refused: a forked GL/OpenMP state is not safe.
 
     Returns:
         One :class:`EpisodeResult` per unique spec, in ``specs`` order.
@@ -704,6 +711,10 @@ def run_episodes(
     if worker_timeout_s <= 0:
         raise ValueError(f"worker_timeout_s: expected > 0, got {worker_timeout_s!r}")
     stats = stats if stats is not None else RolloutStats()
+    if context is None:
+        context = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    if context not in ("forkserver", "spawn"):
+        raise ValueError(f"context: expected None, 'forkserver' or 'spawn', got {context!r}")
 
     log = _ResultsLog(results_path)
     done: dict[str, EpisodeResult] = {}

@@ -1,0 +1,8 @@
+"""Lightning callbacks: training interventions (Fast-AT, View Swap) and view-collapse diagnostics."""
+
+from lightning_vrob.callbacks.closed_loop_eval import ClosedLoopEvalCallback
+from lightning_vrob.callbacks.fast_at import FastATCallback
+from lightning_vrob.callbacks.view_reliance import CollapseAlarm, ViewRelianceProbe
+from lightning_vrob.callbacks.view_swap import ViewSwapCallback
+
+__all__ = ["ClosedLoopEvalCallback", "CollapseAlarm", "FastATCallback", "ViewRelianceProbe", "ViewSwapCallback"]
