@@ -42,11 +42,16 @@ def _ids(spec: str) -> list[int]:
 def sequential_batch1(policy, specs, *, image_size: int, horizon: int) -> tuple[float, list[bool], int, int]:
     """(a): returns (wall seconds, successes, steps, renders)."""
     import torch
-
-    from lightning_vrob.sim.envs import NUM_WAIT_STEPS, WAIT_ACTION, libero_init_states, libero_task_info, quat_to_axis_angle
-    from lightning_vrob.sim.rollout import RolloutContext
-
     from libero.libero.envs import OffScreenRenderEnv
+
+    from lightning_vrob.sim.envs import (
+        NUM_WAIT_STEPS,
+        WAIT_ACTION,
+        libero_init_states,
+        libero_task_info,
+        quat_to_axis_angle,
+    )
+    from lightning_vrob.sim.rollout import RolloutContext
 
     t0 = time.perf_counter()
     successes, total_steps, renders = [], 0, 0
@@ -75,7 +80,11 @@ def sequential_batch1(policy, specs, *, image_size: int, horizon: int) -> tuple[
                     views = {k: v.permute(2, 0, 1)[None].float() / 255.0 for k, v in views.items()}
                     proprio = torch.from_numpy(
                         np.concatenate(
-                            [obs["robot0_eef_pos"], quat_to_axis_angle(obs["robot0_eef_quat"]), obs["robot0_gripper_qpos"]]
+                            [
+                                obs["robot0_eef_pos"],
+                                quat_to_axis_angle(obs["robot0_eef_quat"]),
+                                obs["robot0_gripper_qpos"],
+                            ]
                         )[None]
                     ).float()
                     policy.set_rollout_context([RolloutContext(spec, t, 0, os.getpid())])
@@ -114,7 +123,9 @@ def _pure_task(args) -> tuple[int, int, float]:
     return steps, renders, 0.0
 
 
-def pure_sim_render(specs, actions, episodes_steps, *, image_size: int, horizon: int, workers: int) -> tuple[float, int, int]:
+def pure_sim_render(
+    specs, actions, episodes_steps, *, image_size: int, horizon: int, workers: int
+) -> tuple[float, int, int]:
     """(c): returns (wall seconds, steps, renders)."""
     by_task: dict[tuple[str, int], list] = {}
     for s in specs:
@@ -143,43 +154,59 @@ def main(argv: Sequence[str] | None = None) -> None:
     from lightning_vrob.sim.rollout import EpisodeSpec, RolloutStats, run_episodes
 
     specs = [EpisodeSpec(args.suite, t, k) for t in _ids(args.tasks) for k in _ids(args.inits)]
-    print(f"episodes: {len(specs)} ({args.suite} tasks {args.tasks} x init states {args.inits}), "
-          f"{args.image_size} px, action horizon {args.horizon}, workers {args.workers}, cpus {os.cpu_count()}")
+    print(
+        f"episodes: {len(specs)} ({args.suite} tasks {args.tasks} x init states {args.inits}), "
+        f"{args.image_size} px, action horizon {args.horizon}, workers {args.workers}, cpus {os.cpu_count()}"
+    )
     t0 = time.perf_counter()
     actions, expert = record_expert_actions(specs)
-    print(f"expert (no rendering, not timed below): {sum(e.success for e in expert.values())}/{len(specs)} "
-          f"successes in {time.perf_counter() - t0:.1f} s")
+    print(
+        f"expert (no rendering, not timed below): {sum(e.success for e in expert.values())}/{len(specs)} "
+        f"successes in {time.perf_counter() - t0:.1f} s"
+    )
     policy = ExpertReplayPolicy(actions, chunk=args.horizon)
 
     # (b) first: it is the one this benchmark is about
     stats = RolloutStats()
-    results = run_episodes(policy, specs, num_workers=args.workers, image_size=args.image_size,
-                           action_horizon=args.horizon, stats=stats)
+    results = run_episodes(
+        policy, specs, num_workers=args.workers, image_size=args.image_size, action_horizon=args.horizon, stats=stats
+    )
     b_wall = stats.wall_s
     b_steps = sum(r.steps for r in results)
     # one observation at reset and one after every non-final chunk: ceil(steps / horizon) observations of 2 views
     b_renders = sum(2 * max(1, math.ceil(r.steps / args.horizon)) for r in results)
     b_eps = len(results) / b_wall
     errors = [r.error for r in results if r.error]
-    print(f"(b) runner, {args.workers} workers, batched, render per chunk: success {sum(r.success for r in results)}/"
-          f"{len(results)}, wall {b_wall:.1f} s, {b_eps:.3f} episodes/s, {b_steps / b_wall:.1f} steps/s, "
-          f"renders/step {b_renders / max(b_steps, 1):.2f}, mean policy batch {stats.policy_rows / max(stats.policy_calls, 1):.2f}"
-          + (f", errors {errors}" if errors else ""))
+    print(
+        f"(b) runner, {args.workers} workers, batched, render per chunk: success {sum(r.success for r in results)}/"
+        f"{len(results)}, wall {b_wall:.1f} s, {b_eps:.3f} episodes/s, {b_steps / b_wall:.1f} steps/s, "
+        f"renders/step {b_renders / max(b_steps, 1):.2f}, "
+        f"mean policy batch {stats.policy_rows / max(stats.policy_calls, 1):.2f}"
+        + (f", errors {errors}" if errors else "")
+    )
 
     steps_of = {r.key: r.steps for r in results}
-    c_wall, c_steps, c_renders = pure_sim_render(specs, actions, steps_of, image_size=args.image_size,
-                                                 horizon=args.horizon, workers=args.workers)
-    print(f"(c) pure sim+render of the same steps ({args.workers} processes, no policy/IPC): wall {c_wall:.1f} s, "
-          f"{c_steps} steps, {c_renders} renders")
-    print(f"runner wall / pure sim+render wall: {b_wall / c_wall:.2f}x (target <= 1.15x); in-worker sim+render "
-          f"{stats.sim_seconds:.1f} s summed over workers")
+    c_wall, c_steps, c_renders = pure_sim_render(
+        specs, actions, steps_of, image_size=args.image_size, horizon=args.horizon, workers=args.workers
+    )
+    print(
+        f"(c) pure sim+render of the same steps ({args.workers} processes, no policy/IPC): wall {c_wall:.1f} s, "
+        f"{c_steps} steps, {c_renders} renders"
+    )
+    print(
+        f"runner wall / pure sim+render wall: {b_wall / c_wall:.2f}x (target <= 1.15x); in-worker sim+render "
+        f"{stats.sim_seconds:.1f} s summed over workers"
+    )
 
     if not args.skip_sequential:
-        a_wall, a_succ, a_steps, a_renders = sequential_batch1(policy, specs, image_size=args.image_size,
-                                                               horizon=args.horizon)
+        a_wall, a_succ, a_steps, a_renders = sequential_batch1(
+            policy, specs, image_size=args.image_size, horizon=args.horizon
+        )
         a_eps = len(specs) / a_wall
-        print(f"(a) sequential batch-1, render every step: success {sum(a_succ)}/{len(specs)}, wall {a_wall:.1f} s, "
-              f"{a_eps:.3f} episodes/s, {a_steps / a_wall:.1f} steps/s, renders/step {a_renders / max(a_steps, 1):.2f}")
+        print(
+            f"(a) sequential batch-1, render every step: success {sum(a_succ)}/{len(specs)}, wall {a_wall:.1f} s, "
+            f"{a_eps:.3f} episodes/s, {a_steps / a_wall:.1f} steps/s, renders/step {a_renders / max(a_steps, 1):.2f}"
+        )
         print(f"speed-up {b_eps / a_eps:.1f}x  (runner episodes/s over sequential batch-1, target >= 4x)")
 
 

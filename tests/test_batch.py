@@ -1,8 +1,8 @@
 import pytest
 import torch
+from tests.conftest import make_batch
 
 from lightning_vrob.batch import BatchContractError, replace_views, validate_batch
-from tests.conftest import make_batch
 
 
 def test_valid_batch_returns_batch_size():

@@ -130,7 +130,7 @@ def test_generate_keeps_finished_parts_after_a_kill(tmp_path):
     task_file = next(out.glob("*_demo.hdf5"))
     # simulate "killed after the episode was written but before the task file was assembled"
     parts = out / ".parts" / task_file.name[: -len("_demo.hdf5")]
-    parts.mkdir(parents=True)
+    parts.mkdir(parents=True, exist_ok=True)
     with h5py.File(task_file, "r") as src, h5py.File(parts / "init_007.hdf5", "w") as dst:
         dst.create_group("data")
         src.copy(src["data/demo_0"], dst["data"], name="demo_0")

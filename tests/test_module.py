@@ -1,11 +1,11 @@
 import lightning as L
 import pytest
 import torch
+from tests.conftest import make_batch
 from torch.utils.data import DataLoader
 
 from lightning_vrob.batch import BatchContractError
 from lightning_vrob.module import MultiViewVLAModule, cosine_with_warmup
-from tests.conftest import make_batch
 
 
 def _cnn(**kw) -> MultiViewVLAModule:

@@ -8,10 +8,12 @@ Three things live here because every process that renders needs them, in this or
    ``libEGL`` is not installed. An explicit ``MUJOCO_GL`` is never overridden.
 2. :func:`configure_fast_rendering` turns multi-sample anti-aliasing off (``offsamples=0``) and planar
    reflections off on a robosuite render context; on the LIBERO scenes that rendered 1.6-2.4x faster.
-3. :func:`make_current` makes a context current before every render. A robosuite render context that is
-   garbage-collected calls ``eglReleaseThread()``, which silently detaches *another* env's context in the
-   same thread; renders then return the previous frame in ~0.1 ms. Making the context current first
-   (about 10 us) removes that failure mode regardless of when old envs are collected.
+3. Stale frames. A robosuite render context that is garbage-collected frees its MuJoCo GL objects in
+   whatever GL context is current -- usually a *newer* env's, whose framebuffer then disappears -- and calls
+   ``eglReleaseThread()``; that env's renders then silently return the previous frame in ~0.4 ms.
+   :func:`patch_render_context_free` makes a dying context current before it frees anything, and
+   :func:`make_current` (about 10 us) runs before every render. Together they make frames correct no matter
+   when old envs are collected (tested in ``tests/test_sim_env.py``).
 """
 
 from __future__ import annotations
@@ -86,6 +88,25 @@ def make_current(render_context: Any) -> None:
     gl_ctx = getattr(render_context, "gl_ctx", None)
     if gl_ctx is not None:
         gl_ctx.make_current()
+
+
+def patch_render_context_free() -> None:
+    """Make robosuite's ``MjRenderContext.__del__`` free its GL objects in its own context (idempotent)."""
+    from robosuite.utils.binding_utils import MjRenderContext
+
+    if getattr(MjRenderContext, "_vrob_safe_del", False):
+        return
+    original = MjRenderContext.__del__
+
+    def __del__(self: Any) -> None:
+        try:
+            make_current(self)
+        except Exception:  # noqa: BLE001 - the context may be half-built; free what exists
+            pass
+        original(self)
+
+    MjRenderContext.__del__ = __del__
+    MjRenderContext._vrob_safe_del = True
 
 
 def free_render_context(sim: Any) -> None:

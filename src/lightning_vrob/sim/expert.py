@@ -417,7 +417,9 @@ class WaypointExpert:
         return _Grasp(np.array([point_xy[0], point_xy[1], z]), yaw, float(hi[2]) + 0.07, close_dir)
 
     # ------------------------------------------------------------ control
-    def _servo(self, obs: dict[str, Any], target: np.ndarray, yaw: float, grip: float, speed: float | None = None) -> np.ndarray:
+    def _servo(
+        self, obs: dict[str, Any], target: np.ndarray, yaw: float, grip: float, speed: float | None = None
+    ) -> np.ndarray:
         pos = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         rot = _quat_xyzw_to_mat(obs["robot0_eef_quat"])
         dpos = (np.asarray(target) - pos) / _POS_SCALE
@@ -597,7 +599,9 @@ def run_expert(
         grip.append(np.asarray(obs["robot0_gripper_qpos"], dtype=np.float64))
         joints.append(np.asarray(obs["robot0_joint_pos"], dtype=np.float64))
         robot.append(
-            np.concatenate([obs["robot0_gripper_qpos"], obs["robot0_eef_pos"], obs["robot0_eef_quat"]]).astype(np.float64)
+            np.concatenate([obs["robot0_gripper_qpos"], obs["robot0_eef_pos"], obs["robot0_eef_quat"]]).astype(
+                np.float64
+            )
         )
         action = expert.act(obs)
         actions.append(action)
@@ -666,7 +670,9 @@ class ExpertReplayPolicy:
         return out
 
 
-def record_expert_actions(specs: Any, *, max_steps: int | None = None) -> tuple[dict[str, np.ndarray], dict[str, ExpertEpisode]]:
+def record_expert_actions(
+    specs: Any, *, max_steps: int | None = None
+) -> tuple[dict[str, np.ndarray], dict[str, ExpertEpisode]]:
     """Run the expert (no rendering) on clean episode specs and return their action sequences.
 
     Args:

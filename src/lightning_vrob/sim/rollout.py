@@ -114,7 +114,9 @@ class EpisodeSpec:
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
                 raise ValueError(f"{name}: expected an int >= 0, got {v!r}")
         if self.severity is not None and (
-            isinstance(self.severity, bool) or not isinstance(self.severity, (int, np.integer)) or not 1 <= self.severity <= 5
+            isinstance(self.severity, bool)
+            or not isinstance(self.severity, (int, np.integer))
+            or not 1 <= self.severity <= 5
         ):
             raise ValueError(f"severity: expected None or an int in 1..5, got {self.severity!r}")
         validate_condition(self.condition)
@@ -166,7 +168,9 @@ class EpisodeResult:
         return self.spec.key
 
     @classmethod
-    def failed(cls, spec: EpisodeSpec, error: str, *, steps: int = 0, wall_s: float = 0.0, worker: int = -1) -> EpisodeResult:
+    def failed(
+        cls, spec: EpisodeSpec, error: str, *, steps: int = 0, wall_s: float = 0.0, worker: int = -1
+    ) -> EpisodeResult:
         return cls(
             spec.suite, spec.task_id, spec.init_state, spec.condition, spec.seed, spec.severity,
             success=False, steps=steps, wall_s=wall_s, error=error, worker=worker,
@@ -289,7 +293,9 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
 
     metadata: dict[str, Any] = {"render_modes": []}
 
-    def __init__(self, image_size: int = 128, action_horizon: int = DEFAULT_ACTION_HORIZON, max_steps: int | None = None) -> None:
+    def __init__(
+        self, image_size: int = 128, action_horizon: int = DEFAULT_ACTION_HORIZON, max_steps: int | None = None
+    ) -> None:
         from lightning_vrob._optional import require
 
         spaces = require("gymnasium.spaces", "sim", "the rollout env")
@@ -513,7 +519,9 @@ class _Pool:
             # workers fork from a server that has imported the simulator stack once: a (re)started worker is up in
             # ~0.1 s instead of re-importing torch, robosuite and LIBERO (~4 s); no GL context exists in the server
             self.ctx = mp.get_context("forkserver")
-            self.ctx.set_forkserver_preload(["lightning_vrob.sim.rollout", "lightning_vrob.sim.envs", "libero.libero.envs"])
+            self.ctx.set_forkserver_preload(
+                ["lightning_vrob.sim.rollout", "lightning_vrob.sim.envs", "libero.libero.envs"]
+            )
         else:
             self.ctx = mp.get_context(context)
         self.env_kwargs = env_kwargs
@@ -694,7 +702,10 @@ def run_episodes(
     """
     t_run = time.perf_counter()
     if not callable(getattr(policy, "predict_action_chunk", None)):
-        raise TypeError(f"policy: expected an object with predict_action_chunk(views, instruction, proprio), got {type(policy).__name__}")
+        raise TypeError(
+            "policy: expected an object with predict_action_chunk(views, instruction, proprio), "
+            f"got {type(policy).__name__}"
+        )
     specs_list: list[EpisodeSpec] = []
     seen: set[str] = set()
     for s in specs:
@@ -703,7 +714,12 @@ def run_episodes(
         if s.key not in seen:
             seen.add(s.key)
             specs_list.append(s)
-    for name, v, lo in (("num_workers", num_workers, 1), ("action_horizon", action_horizon, 1), ("video_episodes", video_episodes, 0), ("image_size", image_size, 8)):  # noqa: E501
+    for name, v, lo in (
+        ("num_workers", num_workers, 1),
+        ("action_horizon", action_horizon, 1),
+        ("video_episodes", video_episodes, 0),
+        ("image_size", image_size, 8),
+    ):  # noqa: E501
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
             raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
     if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
@@ -787,7 +803,9 @@ def run_episodes(
     def fail(w: _Worker, why: str) -> None:
         spec = w.spec
         if spec is not None:
-            finish(EpisodeResult.failed(spec, why, steps=w.steps, wall_s=time.perf_counter() - w.started, worker=w.index))
+            finish(
+                EpisodeResult.failed(spec, why, steps=w.steps, wall_s=time.perf_counter() - w.started, worker=w.index)
+            )
         stats.restarts += 1
         pool.restart(w)
 
