@@ -109,3 +109,26 @@ def test_cosine_with_warmup_shape():
     assert cosine_with_warmup(300, 300, 1000) == pytest.approx(1.0)
     assert cosine_with_warmup(650, 300, 1000) == pytest.approx(0.5)
     assert cosine_with_warmup(1000, 300, 1000) == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.slow
+def test_tiny_qwen_trains_20_steps_and_loss_falls(tmp_path):
+    """Acceptance of the foundation issue: the tiny Qwen3.5 + LoRA + OFT module overfits a fixed batch."""
+    torch.manual_seed(0)
+    m = MultiViewVLAModule(backbone="tiny-qwen3.5", image_size=64, lr_backbone=1e-3, lr_head=1e-3, warmup_steps=0,
+                           head_mlp_dim=128)
+    assert m.lora_modules and not any("patch_embed" in n for n in m.lora_modules)
+    b = make_batch(b=4, size=64)
+    with torch.no_grad():
+        first = float(m.eval().action_loss(b))
+    m.train()
+    trainer = L.Trainer(max_steps=20, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, default_root_dir=tmp_path, enable_model_summary=False)
+    trainer.fit(m, _loader(b, 20))
+    with torch.no_grad():
+        last = float(m.eval().action_loss(b))
+    assert last < 0.8 * first, (first, last)
+    for v in b["views"].values():
+        v.requires_grad_(True)
+    m.train().action_loss(b).backward()
+    assert b["views"]["third"].grad.abs().sum() > 0 and b["views"]["wrist"].grad.abs().sum() > 0

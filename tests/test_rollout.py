@@ -41,7 +41,8 @@ def test_replay_reproduces_expert_and_resume(expert, tmp_path):
     path = tmp_path / "results.jsonl"
     stats = RolloutStats()
     results = run_episodes(
-        policy, SPECS, num_workers=2, results_path=path, video_episodes=1, video_dir=tmp_path / "videos", stats=stats
+        policy, SPECS, num_workers=2, results_path=path, video_episodes=1, video_dir=tmp_path / "videos", stats=stats,
+        batch_wait_s=float("inf"),
     )
     assert [r.key for r in results] == [s.key for s in SPECS]
     for r in results:

@@ -249,15 +249,21 @@ def build_datamodule(cfg: DataConfig, model: ModelConfig, seed: int):
     from lightning_vrob.data import MultiViewDataModule
 
     if cfg.source == "generate":
-        from lightning_vrob.data.generate import ensure_demos
+        from lightning_vrob.data.generate import format_report, generate_demos
 
-        paths = ensure_demos(
-            suite=cfg.suite,
-            tasks=cfg.tasks,
-            episodes_per_task=cfg.episodes_per_task,
+        out_dir = _resolve_path(cfg.cache_dir) / f"{cfg.suite}_{cfg.frame_size}px"
+        reports = generate_demos(
+            cfg.suite,
+            cfg.tasks if cfg.tasks is not None else list(range(10)),
+            cfg.episodes_per_task,
+            out_dir,
             image_size=cfg.frame_size,
-            out_dir=_resolve_path(cfg.cache_dir),
+            seed=seed,
         )
+        print(format_report(reports, cfg.episodes_per_task))
+        paths = [Path(r.path) for r in reports if r.path and r.kept > 0]
+        if not paths:
+            raise RuntimeError(f"data.source=generate: the scripted expert kept no demonstration in {out_dir}")
     elif cfg.source == "synthetic":
         from lightning_vrob.data.synthetic import write_synthetic_libero_hdf5
 

@@ -129,6 +129,16 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
+def _grasp_yaw(close_dir: float) -> float:
+    """End-effector yaw in (-pi/2, pi/2] whose y axis (the fingers' closing axis) is along ``close_dir``."""
+    yaw = _wrap(close_dir + math.pi / 2)
+    if yaw > math.pi / 2:
+        yaw -= math.pi
+    elif yaw <= -math.pi / 2:
+        yaw += math.pi
+    return yaw
+
+
 def _subtree_bodies(model: Any, root: int) -> set[int]:
     out = {root}
     for b in range(root + 1, model.nbody):
@@ -389,17 +399,15 @@ class WaypointExpert:
                 center = u * (pu.max() + pu.min()) / 2 + v * (pv.max() + pv.min()) / 2
                 score = min(self._clearance(neighbours, center, phi, z), 0.03) - 0.2 * max(w - width, 0.0)
                 candidates.append((score, phi, center, z))
-        else:  # rim grasp, fingers across the wall; prefer the side facing the robot
+        else:  # rim grasp, fingers across the wall, on the side with room and the least wrist rotation
             c = shape.center_xy
-            base = self._robot_base_xy() - c
-            base_angle = math.atan2(base[1], base[0])
             radius = float(np.max(np.linalg.norm(shape.points[:, :2] - c, axis=1))) * 0.72
             z = float(hi[2]) - 0.012
-            for k in range(-3, 4):
-                ang = base_angle + k * math.radians(30)
+            for k in range(12):
+                ang = k * math.radians(30)
                 d = np.array([math.cos(ang), math.sin(ang)])
                 point = c + d * max(radius - 0.012, 0.0)
-                score = min(self._clearance(neighbours, point, ang, z), 0.03) - 0.002 * abs(k)
+                score = min(self._clearance(neighbours, point, ang, z), 0.03) - 0.006 * abs(_grasp_yaw(ang))
                 candidates.append((score, ang, point, z))
         if not candidates:
             raise UnsupportedTaskError(f"{self.env.info.name}: no feasible grasp for {name!r}")
@@ -409,11 +417,7 @@ class WaypointExpert:
                 for sc, phi, p, z in candidates
             ]
         score, close_dir, point_xy, z = max(candidates, key=lambda c: c[0])
-        yaw = _wrap(close_dir + math.pi / 2)
-        if yaw > math.pi / 2:
-            yaw -= math.pi
-        elif yaw <= -math.pi / 2:
-            yaw += math.pi
+        yaw = _grasp_yaw(close_dir)
         return _Grasp(np.array([point_xy[0], point_xy[1], z]), yaw, float(hi[2]) + 0.07, close_dir)
 
     # ------------------------------------------------------------ control
@@ -455,7 +459,9 @@ class WaypointExpert:
             g = self._grasp
             above = np.array([g.point[0], g.point[1], max(g.approach_z, pos[2] if self._count < 3 else g.approach_z)])
             above[2] = g.approach_z
-            if self._dist(obs, above) < 0.015 and self._yaw_err(obs, g.yaw) < 0.08:
+            near = self._dist(obs, above) < 0.015 and self._yaw_err(obs, g.yaw) < 0.08
+            roughly = self._count > 40 and self._dist(obs, above) < 0.03 and self._yaw_err(obs, g.yaw) < 0.15
+            if near or roughly:
                 return self._goto("descend", obs, g.point, g.yaw, -1.0)
             if self._count > 80:
                 return self._fail("could not reach the approach pose")

@@ -665,6 +665,7 @@ def run_episodes(
     video_fps: int = 20,
     device: Any = None,
     worker_timeout_s: float = 900.0,
+    batch_wait_s: float | None = None,
     show_progress: bool = False,
     on_result: Callable[[EpisodeResult], None] | None = None,
     stats: RolloutStats | None = None,
@@ -687,6 +688,9 @@ def run_episodes(
         video_fps: frames per second of the videos.
         device: device for the policy's inputs (default: the policy's parameters' device, else CPU).
         worker_timeout_s: a worker silent this long on one command is killed; its episode fails.
+        batch_wait_s: longest a worker waiting for actions waits for other workers to join its policy batch;
+            None adapts it to the measured duration of one policy call (0 never waits, ``inf`` always batches
+            every worker that is not resetting).
         show_progress: tqdm bar with the running success rate.
         on_result: called with each new result (in completion order).
         stats: filled with run counters.
@@ -724,6 +728,8 @@ def run_episodes(
             raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
     if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
         raise ValueError(f"max_steps: expected None or an int >= 1, got {max_steps!r}")
+    if batch_wait_s is not None and not batch_wait_s >= 0:
+        raise ValueError(f"batch_wait_s: expected None or a number >= 0, got {batch_wait_s!r}")
     if worker_timeout_s <= 0:
         raise ValueError(f"worker_timeout_s: expected > 0, got {worker_timeout_s!r}")
     stats = stats if stats is not None else RolloutStats()
@@ -776,6 +782,7 @@ def run_episodes(
 
     dev = _policy_device(policy, device)
     set_ctx = getattr(policy, "set_rollout_context", None)
+    ema_policy_s: float | None = None
     env_kwargs = {"image_size": image_size, "action_horizon": action_horizon, "max_steps": max_steps}
     pool = _Pool(min(num_workers, len(todo)), env_kwargs, video_fps, context)
     order = _order_for_reuse([specs_list[i] for i in todo])
@@ -816,9 +823,14 @@ def run_episodes(
             active = [w for w in pool.workers if w.state != "idle"]
             if not active and not queue_:
                 break
-            # a batched policy call once no worker is mid-chunk (workers still resetting do not hold the batch)
+            # Batched policy call: when no worker is mid-chunk (workers still resetting never hold the batch), or when
+            # the first waiting worker has waited as long as one policy call takes -- waiting for stragglers pays
+            # off for an expensive policy, not for a cheap one.
             waiting = [w for w in pool.workers if w.state == "waiting"]
-            if waiting and not any(w.state == "stepping" for w in pool.workers):
+            stepping = any(w.state == "stepping" for w in pool.workers)
+            waited = time.perf_counter() - min((w.since for w in waiting), default=time.perf_counter())
+            limit = batch_wait_s if batch_wait_s is not None else (math.inf if ema_policy_s is None else ema_policy_s)
+            if waiting and (not stepping or waited >= limit):
                 rows = [w.index for w in waiting]
                 views, proprio = _to_views(pool.obs, rows, dev)
                 views = _apply_interventions(views, [w.spec.condition for w in waiting])
@@ -826,7 +838,9 @@ def run_episodes(
                     set_ctx([RolloutContext(w.spec, w.steps, w.index, w.process.pid) for w in waiting])
                 t0 = time.perf_counter()
                 chunks = _call_policy(policy, views, [w.instruction for w in waiting], proprio, len(waiting))
-                stats.policy_seconds += time.perf_counter() - t0
+                dt = time.perf_counter() - t0
+                stats.policy_seconds += dt
+                ema_policy_s = dt if ema_policy_s is None else 0.8 * ema_policy_s + 0.2 * dt
                 stats.policy_calls += 1
                 stats.policy_rows += len(waiting)
                 for w, chunk in zip(waiting, chunks, strict=True):
@@ -842,7 +856,8 @@ def run_episodes(
                     if w.state == "idle" and queue_:
                         start(w)
                 continue
-            ready = wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout=1.0)
+            timeout = 1.0 if not waiting else max(0.0, min(1.0, limit - waited))
+            ready = wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout=timeout)
             now = time.perf_counter()
             for w in busy:
                 if w.conn in ready:
@@ -857,7 +872,7 @@ def run_episodes(
                         continue
                     kind = msg[0]
                     if kind == "obs":
-                        w.state, w.instruction, w.steps = "waiting", msg[1], msg[2]
+                        w.state, w.instruction, w.steps, w.since = "waiting", msg[1], msg[2], time.perf_counter()
                     elif kind == "done":
                         _, success, steps, wall, vpath, instr, shift, sim_s = msg
                         stats.sim_seconds += sim_s
