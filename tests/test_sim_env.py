@@ -97,6 +97,22 @@ def test_fixed_init_states_and_wait_steps(env):
     assert env.get_state()[0] == pytest.approx(init_time + 10 * 0.05, abs=1e-6)
 
 
+def test_episode_does_not_depend_on_what_the_env_ran_before(env):
+    seq = [np.array([0.3 * np.sin(t), 0.2, -0.4, 0.0, 0.0, 0.1, 1.0 if t % 7 < 4 else -1.0]) for t in range(15)]
+
+    def run(init):
+        env.reset(init)
+        for a in seq:
+            env.step(a)
+        return env.get_state()
+
+    first = run(2)
+    env.reset(5)
+    for _ in range(5):
+        env.step([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])  # leaves the gripper command closed, unlike a fresh env
+    np.testing.assert_array_equal(run(2), first)
+
+
 def test_proprio_layout(env):
     obs = env.reset(0)
     p = env.proprio()
@@ -179,3 +195,27 @@ def test_mujoco_gl_is_headless():
     import os
 
     assert os.environ.get("MUJOCO_GL") in ("egl", "osmesa")
+
+
+def test_plain_robosuite_task_through_the_same_adapter():
+    from lightning_vrob.sim.envs import SimEnv, TaskInfo, register_suite
+
+    env = SimEnv.from_robosuite("Lift", image_size=64, max_steps=30)
+    try:
+        env.reset(3)  # for plain robosuite tasks the init state is the placement seed
+        a = env.get_state()
+        frames = env.render()
+        assert frames["third"].shape == (64, 64, 3) and frames["wrist"].std() > 5
+        env.reset(4)
+        assert not np.allclose(env.get_state(), a)
+        env.reset(3)
+        np.testing.assert_allclose(env.get_state(), a)
+        assert env.proprio().shape == (8,) and env.instruction == "lift the red cube"
+    finally:
+        env.close()
+    info = TaskInfo("test_lift", 0, "Lift", "lift the red cube", "", 0, 30)
+    register_suite("test_lift", lambda task_id, **kw: SimEnv.from_robosuite("Lift", **{k: kw[k] for k in ("image_size",)}),
+                   num_tasks=1, describe=lambda task_id: info)  # fmt: skip
+    assert task_info("test_lift", 0) == info
+    with pytest.raises(ValueError, match="env_name"):
+        SimEnv.from_robosuite("NoSuchTask")

@@ -44,3 +44,4 @@ rollout:
   num_workers: 2
   frame_size: 128
   video_episodes: 1
+  every_n_validations: 2

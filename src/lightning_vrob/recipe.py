@@ -40,6 +40,7 @@ class DataConfig:
         val_fraction: fraction of episodes held out for validation (split by episode).
         normalization: action normalisation: ``bounds_q99`` (OpenVLA), ``mean_std`` or ``none``.
         cache_in_memory: decode all frames once into memory (small datasets, fast CPU training).
+        generate_workers: simulator processes used by ``generate`` (one task each at a time).
     """
 
     source: str = "generate"
@@ -53,6 +54,7 @@ class DataConfig:
     val_fraction: float = 0.05
     normalization: str = "bounds_q99"
     cache_in_memory: bool = False
+    generate_workers: int = 2
 
 
 @dataclass
@@ -258,6 +260,7 @@ def build_datamodule(cfg: DataConfig, model: ModelConfig, seed: int):
             cfg.episodes_per_task,
             out_dir,
             image_size=cfg.frame_size,
+            workers=cfg.generate_workers,
             seed=seed,
         )
         print(format_report(reports, cfg.episodes_per_task))
@@ -355,6 +358,9 @@ def build_callbacks(
                 video_episodes=rollout.video_episodes,
                 seed=train.seed,
                 runner_kwargs={"image_size": rollout.frame_size},
+                # Rollouts only on every `every_n_validations`-th validation (the recipe monitors no rollout
+                # metric, so nothing needs their values carried forward to the other validations).
+                carry_forward=False,
             )
         )
     cbs.append(

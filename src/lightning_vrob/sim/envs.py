@@ -487,6 +487,7 @@ class SimEnv:
             except RandomizationError:
                 if attempt == 19:
                     raise
+        self._reset_hidden_state()
         if resolved is not None:
             obs = self._set_flat_state(resolved)
         self._shift = shift
@@ -508,6 +509,16 @@ class SimEnv:
         self._success = False
         self._last_obs = obs
         return obs
+
+    def _reset_hidden_state(self) -> None:
+        # robosuite keeps the gripper's speed-limited command (``current_action``) across soft resets; a rebuilt env
+        # starts it at zero. Zero it so every episode starts like the first one of a fresh env (determinism does
+        # not depend on which episodes a reused env ran before).
+        for robot in getattr(self.raw_env, "robots", ()):
+            grippers = getattr(robot, "gripper", None)
+            for g in grippers.values() if isinstance(grippers, dict) else [grippers]:
+                if g is not None and hasattr(g, "current_action"):
+                    g.current_action = np.zeros_like(g.current_action)
 
     def _set_flat_state(self, state: np.ndarray) -> dict[str, Any]:
         # What LIBERO's ControlEnv.set_init_state does, on the inner env.

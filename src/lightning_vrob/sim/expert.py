@@ -270,10 +270,11 @@ class WaypointExpert:
     _carry_z: float = 0.0
     _release_z: float = 0.0
     _target_xy: np.ndarray | None = None
-    _yaw: float = 0.0
     _retreat_z: float = 0.0
+    _target_top: float = 0.0
     _failed_dirs: list[float] = field(default_factory=list)
-    _z_hist: list[float] = field(default_factory=list)
+    _hist: list[float] = field(default_factory=list)  # progress of the current phase (distance or height)
+    _ierr: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def __post_init__(self) -> None:
         if not isinstance(self.env, SimEnv):
@@ -285,7 +286,7 @@ class WaypointExpert:
         """Start over at the first goal term (call after ``env.reset``)."""
         self._idx, self._phase, self._count, self._tries = 0, "approach", 0, 0
         self._grasp, self._offset, self.error = None, None, ""
-        self._failed_dirs, self._z_hist = [], []
+        self._failed_dirs, self._hist, self._ierr = [], [], np.zeros(3)
 
     @property
     def finished(self) -> bool:
@@ -333,7 +334,31 @@ class WaypointExpert:
                 top = max(float(pos[2]), top if "top" in step.target or "cook" in step.target else float(pos[2]))
         else:
             top = float(pos[2])
-        return pos[:2], top
+        xy = pos[:2]
+        if step.relation == "in":  # a container: drop beside what is already inside, not on top of it
+            xy = self._free_spot(step.obj, xy, np.asarray(model.site_size[sid][:2]), data.site_xmat[sid].reshape(3, 3))
+        return xy, top
+
+    def _free_spot(self, obj: str, center: np.ndarray, half: np.ndarray, rot: np.ndarray) -> np.ndarray:
+        """The point of a 3x3 grid over the inner half of a region farthest from other objects inside it."""
+        inner = self.env.raw_env
+        others = []
+        for name in inner.objects_dict:
+            if name == obj:
+                continue
+            p = self._obj_pos(name)[:2]
+            if np.linalg.norm(p - center) < float(np.linalg.norm(half)) + 0.02:
+                others.append(p)
+        if not others:
+            return center
+        best, best_d = center, -1.0
+        for u in (-0.5, 0.0, 0.5):
+            for v in (-0.5, 0.0, 0.5):
+                cand = center + rot[:2, :2] @ (np.array([u, v]) * half)
+                d = min(float(np.linalg.norm(cand - o)) for o in others) - 0.01 * (abs(u) + abs(v))
+                if d > best_d:
+                    best, best_d = cand, d
+        return best
 
     def _scene_top(self, exclude: str) -> float:
         inner = self.env.raw_env
@@ -397,24 +422,42 @@ class WaypointExpert:
                 if w > _MAX_GRIPPER_WIDTH:
                     continue
                 center = u * (pu.max() + pu.min()) / 2 + v * (pv.max() + pv.min()) / 2
-                score = min(self._clearance(neighbours, center, phi, z), 0.03) - 0.2 * max(w - width, 0.0)
-                candidates.append((score, phi, center, z))
+                reach = max(0.0, float(pv.max() - pv.min()) / 2 - 0.02)  # slide along long objects, off a neighbour
+                for shift in sorted({0.0, -min(reach, 0.015), min(reach, 0.015), -reach, reach}):
+                    point = center + v * shift
+                    score = (
+                        min(self._clearance(neighbours, point, phi, z), 0.03)
+                        - 0.2 * max(w - width, 0.0)
+                        - 0.05 * abs(shift)
+                    )
+                    candidates.append((score, phi, point, z))
         else:  # rim grasp, fingers across the wall, on the side with room and the least wrist rotation
             c = shape.center_xy
-            radius = float(np.max(np.linalg.norm(shape.points[:, :2] - c, axis=1))) * 0.72
-            z = float(hi[2]) - 0.012
+            rel = shape.points[:, :2] - c
+            base = self._robot_base_xy()
             for k in range(12):
                 ang = k * math.radians(30)
                 d = np.array([math.cos(ang), math.sin(ang)])
-                point = c + d * max(radius - 0.012, 0.0)
-                score = min(self._clearance(neighbours, point, ang, z), 0.03) - 0.006 * abs(_grasp_yaw(ang))
+                point = c + d * max(float(np.max(rel @ d)) - 0.012, 0.0)  # just inside the outer wall
+                near = np.linalg.norm(shape.points[:, :2] - point, axis=1) < 0.02
+                top = float(shape.points[near, 2].max()) if near.any() else float(hi[2])  # the rim here (tilted bowls)
+                z = top - 0.012
+                score = (
+                    min(self._clearance(neighbours, point, ang, z), 0.03)
+                    - 0.004 * abs(_grasp_yaw(ang))  # wrist rotation
+                    - 0.15 * float(np.linalg.norm(point - base))  # reach: the near side of far bowls
+                )
                 candidates.append((score, ang, point, z))
         if not candidates:
             raise UnsupportedTaskError(f"{self.env.info.name}: no feasible grasp for {name!r}")
-        for a in avoid:  # directions that already failed
+        rim = width > _MAX_GRIPPER_WIDTH  # rim grasps have a side (2 pi periodic), centre grasps only an axis (pi)
+
+        def apart(phi: float, a: float) -> float:
+            return abs(_wrap(phi - a)) if rim else abs(_wrap(2 * (phi - a))) / 2
+
+        for a in avoid:  # directions that already failed, and their neighbours
             candidates = [
-                (sc - (0.05 if abs(_wrap(2 * (phi - a))) < math.radians(25) else 0.0), phi, p, z)
-                for sc, phi, p, z in candidates
+                (sc - 0.05 * max(0.0, 1.0 - apart(phi, a) / math.radians(65)), phi, p, z) for sc, phi, p, z in candidates
             ]
         score, close_dir, point_xy, z = max(candidates, key=lambda c: c[0])
         yaw = _grasp_yaw(close_dir)
@@ -426,7 +469,11 @@ class WaypointExpert:
     ) -> np.ndarray:
         pos = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         rot = _quat_xyzw_to_mat(obs["robot0_eef_quat"])
-        dpos = (np.asarray(target) - pos) / _POS_SCALE
+        err = np.asarray(target, dtype=np.float64) - pos
+        # integral term near the target: OSC without one settles 1-2 cm short near the edge of the workspace
+        if np.linalg.norm(err) < 0.05:
+            self._ierr = np.clip(self._ierr + err, -0.12, 0.12)
+        dpos = (err + 0.25 * self._ierr) / _POS_SCALE
         limit = self.speed if speed is None else speed
         n = float(np.linalg.norm(dpos))
         if n > limit:
@@ -434,6 +481,10 @@ class WaypointExpert:
         r_err = (_rz(yaw) @ _R_DOWN) @ rot.T
         drot = np.clip(_rot_to_axis_angle(r_err) / _ROT_SCALE, -1.0, 1.0)
         return np.concatenate([dpos, drot, [grip]])
+
+    def _slow_near(self, obs: dict[str, Any], target: np.ndarray) -> float:
+        """Full speed far from ``target``, half speed within 4 cm (contact-rich end of a descent)."""
+        return self.speed if self._dist(obs, target) > 0.04 else 0.5 * self.speed
 
     @staticmethod
     def _dist(obs: dict[str, Any], target: np.ndarray) -> float:
@@ -457,11 +508,14 @@ class WaypointExpert:
                 self._obj_z0 = float(self._obj_pos(step.obj)[2])
                 self._count = 0
             g = self._grasp
-            above = np.array([g.point[0], g.point[1], max(g.approach_z, pos[2] if self._count < 3 else g.approach_z)])
-            above[2] = g.approach_z
-            near = self._dist(obs, above) < 0.015 and self._yaw_err(obs, g.yaw) < 0.08
-            roughly = self._count > 40 and self._dist(obs, above) < 0.03 and self._yaw_err(obs, g.yaw) < 0.15
-            if near or roughly:
+            above = np.array([g.point[0], g.point[1], g.approach_z])
+            dist = self._dist(obs, above)
+            self._hist.append(dist)
+            near = dist < 0.015 and self._yaw_err(obs, g.yaw) < 0.08
+            roughly = self._count > 40 and dist < 0.03 and self._yaw_err(obs, g.yaw) < 0.15
+            # no progress for 10 steps a few cm off (edge of the workspace): descend, which servos further
+            stalled = len(self._hist) > 10 and self._hist[-11] - dist < 0.002 and dist < 0.06
+            if near or roughly or stalled:
                 return self._goto("descend", obs, g.point, g.yaw, -1.0)
             if self._count > 80:
                 return self._fail("could not reach the approach pose")
@@ -470,13 +524,13 @@ class WaypointExpert:
             return self._servo(obs, tgt, g.yaw, -1.0)
         if ph == "descend":
             g = self._grasp
-            self._z_hist.append(float(pos[2]))
-            stalled = len(self._z_hist) > 8 and self._z_hist[-9] - self._z_hist[-1] < 0.002
+            self._hist.append(float(pos[2]))
+            stalled = len(self._hist) > 8 and self._hist[-9] - self._hist[-1] < 0.002
             if self._dist(obs, g.point) < 0.008 or (stalled and pos[2] - g.point[2] < 0.015):
                 return self._goto("close", obs, g.point, g.yaw, 1.0)
             if stalled or self._count > 60:
                 return self._regrasp(obs, f"blocked {pos[2] - g.point[2]:.3f} m above the grasp point")
-            return self._servo(obs, g.point, g.yaw, -1.0, speed=0.6)
+            return self._servo(obs, g.point, g.yaw, -1.0, speed=self._slow_near(obs, g.point))
         if ph == "close":
             g = self._grasp
             if self._count >= 10:
@@ -486,6 +540,7 @@ class WaypointExpert:
             g = self._grasp
             if self._count == 1:
                 self._target_xy, bottom_clear = self._target_geometry(step)
+                self._target_top = bottom_clear
                 obj = self._shape(step.obj)
                 rel_bottom = float(obj.lo[2]) - float(pos[2])
                 clear = max(self._scene_top(step.obj), bottom_clear) + 0.04
@@ -499,8 +554,7 @@ class WaypointExpert:
                 self._offset = obj_pos[:2] - pos[:2]
                 obj = self._shape(step.obj)
                 rel_bottom = float(obj.lo[2]) - float(pos[2])
-                _, target_top = self._target_geometry(step)
-                self._release_z = target_top + 0.015 - rel_bottom
+                self._release_z = self._target_top + 0.015 - rel_bottom
                 return self._goto("carry", obs, lift_to, g.yaw, 1.0)
             if self._count > 80:
                 return self._regrasp(obs, "lift timed out")
@@ -522,7 +576,7 @@ class WaypointExpert:
             tgt = np.array([tgt_xy[0], tgt_xy[1], min(self._release_z, self._carry_z)])
             if self._dist(obs, tgt) < 0.012 or self._count > 60:
                 return self._goto("release", obs, tgt, g.yaw, -1.0)
-            return self._servo(obs, tgt, g.yaw, 1.0, speed=0.6)
+            return self._servo(obs, tgt, g.yaw, 1.0, speed=self._slow_near(obs, tgt))
         if ph == "release":
             g = self._grasp
             if self._count >= 8:
@@ -537,14 +591,15 @@ class WaypointExpert:
             if pos[2] >= self._retreat_z - 0.02 or self._count > 25:
                 self._idx += 1
                 self._phase, self._count, self._tries, self._grasp = "approach", 0, 0, None
-                self._failed_dirs = []
+                self._failed_dirs, self._hist, self._ierr = [], [], np.zeros(3)
                 return self._servo(obs, up, g.yaw, -1.0)
             return self._servo(obs, up, g.yaw, -1.0)
         raise RuntimeError(f"unknown expert phase {ph!r}")
 
     def _goto(self, phase: str, obs: dict[str, Any], target: np.ndarray, yaw: float, grip: float) -> np.ndarray:
         self._phase, self._count = phase, 0
-        self._z_hist = []
+        self._hist = []
+        self._ierr = np.zeros(3)
         return self._servo(obs, target, yaw, grip)
 
     def _regrasp(self, obs: dict[str, Any], why: str) -> np.ndarray:
@@ -556,6 +611,7 @@ class WaypointExpert:
         if self._grasp is not None:
             self._failed_dirs.append(self._grasp.close_dir)
         self._phase, self._count, self._grasp = "approach", 0, None
+        self._hist, self._ierr = [], np.zeros(3)
         return self._servo(obs, pos, yaw, -1.0, speed=0.0)
 
     def _fail(self, why: str) -> np.ndarray:

@@ -310,6 +310,7 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         )
         self.action_space = spaces.Box(-1.0, 1.0, (action_horizon, 7), np.float32)
         self.sim_env: Any = None
+        self._env_key: tuple[str, int] | None = None
         self.spec_: EpisodeSpec | None = None
         self._shift: Any = None
         self._video = False
@@ -322,12 +323,13 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         from lightning_vrob.sim.envs import make_env
 
         cur = self.sim_env
-        if cur is not None and (cur.info.suite, cur.info.task_id) == (spec.suite, spec.task_id):
+        if cur is not None and self._env_key == (spec.suite, spec.task_id):
             return cur
         if cur is not None:  # close (and collect) the old env before the next one: no stale EGL frames
             cur.close()
             self.sim_env = None
         self.sim_env = make_env(spec.suite, spec.task_id, image_size=self.image_size)
+        self._env_key = (spec.suite, spec.task_id)
         return self.sim_env
 
     def _observe(self, frames: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
@@ -398,7 +400,7 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
     def close(self) -> None:
         if self.sim_env is not None:
             self.sim_env.close()
-            self.sim_env = None
+            self.sim_env, self._env_key = None, None
 
 
 # ------------------------------------------------------------------------------------------------ worker process
@@ -513,7 +515,10 @@ class _Pool:
     """The subprocess workers, with restart on error or death."""
 
     def __init__(self, n: int, env_kwargs: dict[str, Any], video_fps: int, context: str) -> None:
-        from gymnasium.vector.utils import create_shared_memory, read_from_shared_memory
+        from lightning_vrob._optional import require
+
+        vec_utils = require("gymnasium.vector.utils", "sim", "the rollout workers' shared memory")
+        create_shared_memory, read_from_shared_memory = vec_utils.create_shared_memory, vec_utils.read_from_shared_memory
 
         if context == "forkserver":
             # workers fork from a server that has imported the simulator stack once: a (re)started worker is up in
