@@ -249,6 +249,7 @@ class WaypointExpert:
     Args:
         env: the adapter (privileged access to ``env.sim`` and ``env.raw_env``).
         max_regrasps: grasp attempts per object before giving up.
+        max_redo: times an unmet goal term is picked and placed again after the plan ran through.
         speed: largest end-effector goal offset per step, in units of 5 cm.
 
     Attributes:
@@ -257,6 +258,7 @@ class WaypointExpert:
 
     env: SimEnv
     max_regrasps: int = 3
+    max_redo: int = 2
     speed: float = 1.0
     error: str = ""
     _plan: list[PickPlace] = field(default_factory=list)
@@ -272,6 +274,8 @@ class WaypointExpert:
     _target_xy: np.ndarray | None = None
     _retreat_z: float = 0.0
     _target_top: float = 0.0
+    _redo: int = 0
+    _hold_dz: float = 0.0
     _failed_dirs: list[float] = field(default_factory=list)
     _hist: list[float] = field(default_factory=list)  # progress of the current phase (distance or height)
     _ierr: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -286,7 +290,7 @@ class WaypointExpert:
         """Start over at the first goal term (call after ``env.reset``)."""
         self._idx, self._phase, self._count, self._tries = 0, "approach", 0, 0
         self._grasp, self._offset, self.error = None, None, ""
-        self._failed_dirs, self._hist, self._ierr = [], [], np.zeros(3)
+        self._failed_dirs, self._hist, self._ierr, self._redo = [], [], np.zeros(3), 0
 
     @property
     def finished(self) -> bool:
@@ -496,8 +500,10 @@ class WaypointExpert:
 
     def act(self, obs: dict[str, Any]) -> np.ndarray:
         """The next action (7,) for the current robosuite observation dict."""
-        if self.error or self.finished:
+        if self.error:
             return WAIT_ACTION.copy()
+        if self.finished:
+            return self._verify()
         step = self._plan[self._idx]
         pos = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         self._count += 1
@@ -552,6 +558,7 @@ class WaypointExpert:
             if self._dist(obs, lift_to) < 0.02:
                 obj_pos = self._obj_pos(step.obj)
                 self._offset = obj_pos[:2] - pos[:2]
+                self._hold_dz = float(obj_pos[2] - pos[2])
                 obj = self._shape(step.obj)
                 rel_bottom = float(obj.lo[2]) - float(pos[2])
                 self._release_z = self._target_top + 0.015 - rel_bottom
@@ -563,7 +570,7 @@ class WaypointExpert:
             g = self._grasp
             tgt_xy = self._target_xy - self._offset
             tgt = np.array([tgt_xy[0], tgt_xy[1], self._carry_z])
-            if float(self._obj_pos(step.obj)[2]) - self._obj_z0 < 0.01:
+            if self._dropped(step, pos):
                 return self._regrasp(obs, "object dropped while carrying")
             if self._dist(obs, tgt) < 0.015:
                 return self._goto("lower", obs, tgt, g.yaw, 1.0)
@@ -572,6 +579,9 @@ class WaypointExpert:
             return self._servo(obs, tgt, g.yaw, 1.0)
         if ph == "lower":
             g = self._grasp
+            if self._count > 1 and self._dropped(step, pos):
+                return self._regrasp(obs, "object slipped while lowering")
+            self._track_offset(step, pos)
             tgt_xy = self._target_xy - self._offset
             tgt = np.array([tgt_xy[0], tgt_xy[1], min(self._release_z, self._carry_z)])
             if self._dist(obs, tgt) < 0.012 or self._count > 60:
@@ -595,6 +605,41 @@ class WaypointExpert:
                 return self._servo(obs, up, g.yaw, -1.0)
             return self._servo(obs, up, g.yaw, -1.0)
         raise RuntimeError(f"unknown expert phase {ph!r}")
+
+    def _dropped(self, step: PickPlace, pos: np.ndarray) -> bool:
+        """The held object no longer hangs from the hand at the height it was lifted with."""
+        return abs(float(self._obj_pos(step.obj)[2] - pos[2]) - self._hold_dz) > 0.025
+
+    def _track_offset(self, step: PickPlace, pos: np.ndarray) -> None:
+        """Follow the held object's offset from the hand while lowering (objects held at the rim turn).
+
+        Not while carrying: a swinging object lags the hand, and chasing that offset runs away.
+        """
+        now = self._obj_pos(step.obj)[:2] - pos[:2]
+        self._offset = now if self._offset is None else 0.85 * self._offset + 0.15 * now
+
+    def _term_done(self, step: PickPlace) -> bool | None:
+        inner = self.env.raw_env
+        check = getattr(inner, "_eval_predicate", None)
+        if check is None:
+            return None
+        try:
+            return bool(check([step.relation, step.obj, step.target]))
+        except Exception:  # noqa: BLE001 - a predicate the env cannot evaluate alone
+            return None
+
+    def _verify(self) -> np.ndarray:
+        """After the last term: if the env has not reported success within 15 steps, redo an unmet term."""
+        self._count += 1
+        if self._count < 15 or self._redo >= self.max_redo:
+            return WAIT_ACTION.copy()
+        for i, step in enumerate(self._plan):
+            if self._term_done(step) is False:
+                self._redo += 1
+                self._idx, self._phase, self._count, self._tries, self._grasp = i, "approach", 0, 0, None
+                self._failed_dirs, self._hist, self._ierr, self._offset = [], [], np.zeros(3), None
+                break
+        return WAIT_ACTION.copy()
 
     def _goto(self, phase: str, obs: dict[str, Any], target: np.ndarray, yaw: float, grip: float) -> np.ndarray:
         self._phase, self._count = phase, 0
