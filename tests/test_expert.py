@@ -109,6 +109,19 @@ def test_generate_layout_resume_and_dataset(tmp_path):
     again = generate_task("libero_object", 1, 1, out, image_size=64)  # rerun: nothing to do
     assert again.new == 0 and again.kept == 1 and again.attempted == 1
 
+    # a part file left by a killed run (written, not yet merged) is merged on the rerun and not simulated again
+    parts = out / ".parts" / path.name[: -len("_demo.hdf5")]
+    with h5py.File(path, "r") as src, h5py.File(parts / "init_007.hdf5", "w") as dst:
+        dst.create_group("data")
+        src.copy(src["data/demo_0"], dst["data"], name="demo_0")
+    with open(parts / "attempts.jsonl", "a") as fh:  # the killed run also left a torn line
+        fh.write('{"init_state": 7, "success": true, "steps": 1, "error": ""}\n{"init_st')
+    merged = generate_task("libero_object", 1, 2, out, image_size=64)
+    assert merged.new == 0 and merged.kept == 2
+    with h5py.File(path, "r") as f:
+        assert sorted(int(f["data"][k].attrs["init_state_index"]) for k in f["data"]) == [0, 7]
+        assert int(f["data"].attrs["num_demos"]) == 2
+
     try:
         from lightning_vrob.data import MultiViewChunkDataset
     except ImportError:
@@ -121,22 +134,3 @@ def test_generate_layout_resume_and_dataset(tmp_path):
     np.testing.assert_allclose(
         item["views"]["third"].permute(1, 2, 0).numpy(), first_raw[::-1, ::-1].astype(np.float32) / 255.0, atol=1e-6
     )
-
-
-def test_generate_keeps_finished_parts_after_a_kill(tmp_path):
-    """A part file left by a killed run is merged on the rerun, and its init state is not simulated again."""
-    out = tmp_path / "gen"
-    generate_task("libero_object", 2, 1, out, image_size=64)
-    task_file = next(out.glob("*_demo.hdf5"))
-    # simulate "killed after the episode was written but before the task file was assembled"
-    parts = out / ".parts" / task_file.name[: -len("_demo.hdf5")]
-    parts.mkdir(parents=True, exist_ok=True)
-    with h5py.File(task_file, "r") as src, h5py.File(parts / "init_007.hdf5", "w") as dst:
-        dst.create_group("data")
-        src.copy(src["data/demo_0"], dst["data"], name="demo_0")
-    (parts / "attempts.jsonl").write_text('{"init_state": 7, "success": true, "steps": 1, "error": ""}\n{"init_st')
-    rep = generate_task("libero_object", 2, 2, out, image_size=64)
-    assert rep.new == 0 and rep.kept == 2
-    with h5py.File(task_file, "r") as f:
-        assert sorted(int(f["data"][k].attrs["init_state_index"]) for k in f["data"]) == [0, 7]
-        assert int(f["data"].attrs["num_demos"]) == 2

@@ -40,10 +40,7 @@ def test_replay_reproduces_expert_and_resume(expert, tmp_path):
     policy = ExpertReplayPolicy(actions)
     path = tmp_path / "results.jsonl"
     stats = RolloutStats()
-    results = run_episodes(
-        policy, SPECS, num_workers=2, results_path=path, video_episodes=1, video_dir=tmp_path / "videos", stats=stats,
-        batch_wait_s=float("inf"),
-    )
+    results = run_episodes(policy, SPECS, num_workers=2, results_path=path, stats=stats, batch_wait_s=float("inf"))
     assert [r.key for r in results] == [s.key for s in SPECS]
     for r in results:
         ep = episodes[r.key]
@@ -52,13 +49,6 @@ def test_replay_reproduces_expert_and_resume(expert, tmp_path):
         assert r.instruction.startswith("pick the ")
     assert stats.policy_rows > stats.policy_calls  # rows of both workers were batched into one call
     assert stats.restarts == 0
-    # video of the first episode of the condition: side by side third | wrist
-    assert results[0].video_path and os.path.getsize(results[0].video_path) > 1000
-    assert results[1].video_path == "" and results[2].video_path == ""
-    import imageio.v2 as imageio
-
-    frame = imageio.get_reader(results[0].video_path).get_data(0)
-    assert frame.shape == (128, 256, 3)
     lines = path.read_text().splitlines()
     assert len(lines) == 3 and all(json.loads(x)["success"] for x in lines)
     assert summarize(results)["clean"]["success"] == 1.0
@@ -117,24 +107,39 @@ def test_worker_crash_exception_and_intervention(expert, tmp_path):
     assert run_episodes(policy, [killed, bad], num_workers=1, results_path=path)[0].error == r_kill.error
 
 
-def test_gymnasium_env_interface():
+def test_gymnasium_env_interface_and_video(tmp_path):
     import gymnasium as gym
+    import imageio.v2 as imageio
+
+    from lightning_vrob.sim.rollout import _write_video
 
     env = ChunkedEpisodeEnv(image_size=64, action_horizon=4, max_steps=6)
     assert isinstance(env, gym.Env)
     try:
-        obs, info = env.reset(options={"spec": EpisodeSpec("libero_object", 2, 0)})
+        obs, info = env.reset(options={"spec": EpisodeSpec("libero_object", 2, 0), "video": True})
         assert env.observation_space.contains(obs)
         assert info["instruction"] == "pick the salad dressing and place it in the basket"
         wait = np.tile([0, 0, 0, 0, 0, 0, -1.0], (4, 1))
         obs, reward, terminated, truncated, info = env.step(wait)
         assert (reward, terminated, truncated, info["steps"]) == (0.0, False, False, 4)
+        assert "frames" not in info
         _, _, terminated, truncated, info = env.step(wait)
         assert truncated and not terminated and info["steps"] == 6
+        frames = info["frames"]  # the reset frame and one per step, third | wrist side by side
+        assert len(frames) == 7 and frames[0].shape == (64, 128, 3)
         with pytest.raises(ValueError, match="action"):
             env.step(np.zeros((4, 6)))
+        # a clean episode without video on the same env: no frames, and the env is reused (same object)
+        sim = env.sim_env
+        env.reset(options={"spec": EpisodeSpec("libero_object", 2, 1)})
+        assert env.sim_env is sim
+        *_, info = env.step(np.tile([0, 0, 0, 0, 0, 0, -1.0], (8, 1)))
+        assert "frames" not in info and info["steps"] == 4  # the chunk is cut at the action horizon
     finally:
         env.close()
+    path = _write_video(str(tmp_path / "v" / "ep.mp4"), frames, fps=20)
+    reader = imageio.get_reader(path)
+    assert reader.get_data(0).shape == (64, 128, 3) and reader.count_frames() == 7
 
 
 def test_validation():

@@ -229,6 +229,9 @@ def plan_pick_place(env: SimEnv) -> list[PickPlace]:
             raise UnsupportedTaskError(f"{env.info.name}: goal object {obj!r} is a fixture, it cannot be picked")
         if any(h in target for h in _ARTICULATED_HINTS):
             raise UnsupportedTaskError(f"{env.info.name}: target {target!r} is inside an articulated fixture")
+        shape = _body_shape(env.sim, inner.objects_dict[obj].root_body)
+        if shape.narrowest()[0] > _MAX_GRIPPER_WIDTH and shape.hi[2] - shape.lo[2] < 0.03:
+            raise UnsupportedTaskError(f"{env.info.name}: {obj!r} is too wide to grasp and too flat for a rim grasp")
         steps.append(PickPlace(obj, target, pred))
     return steps
 
