@@ -46,13 +46,17 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     batch = random_batch(args.batch, args.size)
-    print(f"batch {args.batch}, two {args.size}px views -> {args.image_size}px, {args.threads} threads, "
-          f"median of {args.repeats}")
+    print(
+        f"batch {args.batch}, two {args.size}px views -> {args.image_size}px, {args.threads} threads, "
+        f"median of {args.repeats}"
+    )
     for name in args.variants.split(","):
         m = MultiViewVLAModule(backbone=name, image_size=args.image_size).train()
         med, times = median_time(step_fn(m, batch), args.repeats)
-        print(f"{name:14s} clean step {med * 1e3:8.1f} ms  (min {min(times) * 1e3:.1f}, max {max(times) * 1e3:.1f}; "
-              f"{m.num_trainable_parameters():,} trainable)")
+        print(
+            f"{name:14s} clean step {med * 1e3:8.1f} ms  (min {min(times) * 1e3:.1f}, max {max(times) * 1e3:.1f}; "
+            f"{m.num_trainable_parameters():,} trainable)"
+        )
 
 
 if __name__ == "__main__":

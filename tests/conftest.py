@@ -18,7 +18,10 @@ torch.set_num_threads(1)
 def make_batch(b: int = 4, size: int = 32, t: int = 8, a: int = 7, p: int = 8, seed: int = 0) -> dict:
     g = torch.Generator().manual_seed(seed)
     return {
-        "views": {"third": torch.rand(b, 3, size, size, generator=g), "wrist": torch.rand(b, 3, size, size, generator=g)},
+        "views": {
+            "third": torch.rand(b, 3, size, size, generator=g),
+            "wrist": torch.rand(b, 3, size, size, generator=g),
+        },
         "instruction": [f"pick up object {i}" for i in range(b)],
         "actions": torch.rand(b, t, a, generator=g) * 2 - 1,
         "proprio": torch.rand(b, p, generator=g),

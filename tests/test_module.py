@@ -10,8 +10,9 @@ from lightning_vrob.module import MultiViewVLAModule, cosine_with_warmup
 
 def _cnn(**kw) -> MultiViewVLAModule:
     torch.manual_seed(0)
-    args = dict(backbone="cnn", image_size=32, hidden_size=32, head_mlp_dim=64, warmup_steps=2,
-                lr_backbone=3e-3, lr_head=3e-3)
+    args = dict(
+        backbone="cnn", image_size=32, hidden_size=32, head_mlp_dim=64, warmup_steps=2, lr_backbone=3e-3, lr_head=3e-3
+    )
     args.update(kw)
     return MultiViewVLAModule(**args)
 
@@ -54,8 +55,15 @@ def test_overfits_fixed_batch_in_20_steps(tmp_path, head):
     m = _cnn(head=head)
     b = make_batch(b=8)
     first = float(m.action_loss(b))
-    trainer = L.Trainer(max_steps=20, accelerator="cpu", logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, default_root_dir=tmp_path, enable_model_summary=False)
+    trainer = L.Trainer(
+        max_steps=20,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        default_root_dir=tmp_path,
+        enable_model_summary=False,
+    )
     trainer.fit(m, _loader(b, 20))
     with torch.no_grad():
         last = float(m.action_loss(b))
@@ -66,8 +74,15 @@ def test_training_step_validates_batch(tmp_path):
     m = _cnn()
     b = make_batch()
     b["views"]["third"] = (b["views"]["third"] * 255).to(torch.uint8)
-    trainer = L.Trainer(max_steps=1, accelerator="cpu", logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, default_root_dir=tmp_path, enable_model_summary=False)
+    trainer = L.Trainer(
+        max_steps=1,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        default_root_dir=tmp_path,
+        enable_model_summary=False,
+    )
     with pytest.raises(BatchContractError, match="uint8"):
         trainer.fit(m, _loader(b, 1))
 
@@ -95,8 +110,14 @@ def test_predict_action_chunk_shape_and_proprio_check():
 
 def test_optimizer_groups_use_paper_learning_rates(tmp_path):
     m = _cnn(lr_backbone=1e-4, lr_head=2e-5, warmup_steps=300)
-    trainer = L.Trainer(max_steps=1000, accelerator="cpu", logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, default_root_dir=tmp_path)
+    trainer = L.Trainer(
+        max_steps=1000,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        default_root_dir=tmp_path,
+    )
     m.trainer = trainer
     cfg = m.configure_optimizers()
     lrs = {g["name"]: g["initial_lr"] for g in cfg["optimizer"].param_groups}
@@ -115,15 +136,23 @@ def test_cosine_with_warmup_shape():
 def test_tiny_qwen_trains_20_steps_and_loss_falls(tmp_path):
     """Acceptance of the foundation issue: the tiny Qwen3.5 + LoRA + OFT module overfits a fixed batch."""
     torch.manual_seed(0)
-    m = MultiViewVLAModule(backbone="tiny-qwen3.5", image_size=64, lr_backbone=1e-3, lr_head=1e-3, warmup_steps=0,
-                           head_mlp_dim=128)
+    m = MultiViewVLAModule(
+        backbone="tiny-qwen3.5", image_size=64, lr_backbone=1e-3, lr_head=1e-3, warmup_steps=0, head_mlp_dim=128
+    )
     assert m.lora_modules and not any("patch_embed" in n for n in m.lora_modules)
     b = make_batch(b=4, size=64)
     with torch.no_grad():
         first = float(m.eval().action_loss(b))
     m.train()
-    trainer = L.Trainer(max_steps=20, accelerator="cpu", logger=False, enable_checkpointing=False,
-                        enable_progress_bar=False, default_root_dir=tmp_path, enable_model_summary=False)
+    trainer = L.Trainer(
+        max_steps=20,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        default_root_dir=tmp_path,
+        enable_model_summary=False,
+    )
     trainer.fit(m, _loader(b, 20))
     with torch.no_grad():
         last = float(m.eval().action_loss(b))

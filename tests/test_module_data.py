@@ -15,8 +15,15 @@ def test_action_stats_saved_in_checkpoint_and_used_for_prediction(tmp_path):
     dm = MultiViewDataModule(paths=[path], batch_size=4, chunk_len=8, val_fraction=0.25, seed=0)
     torch.manual_seed(0)
     m = MultiViewVLAModule(backbone="cnn", image_size=32, hidden_size=32, head_mlp_dim=64, warmup_steps=0)
-    trainer = L.Trainer(max_steps=3, accelerator="cpu", logger=False, enable_progress_bar=False,
-                        default_root_dir=tmp_path, enable_model_summary=False, limit_val_batches=1)
+    trainer = L.Trainer(
+        max_steps=3,
+        accelerator="cpu",
+        logger=False,
+        enable_progress_bar=False,
+        default_root_dir=tmp_path,
+        enable_model_summary=False,
+        limit_val_batches=1,
+    )
     trainer.fit(m, datamodule=dm)
     assert m.action_stats is not None
     ckpt = tmp_path / "m.ckpt"

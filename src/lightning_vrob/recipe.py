@@ -227,6 +227,7 @@ class RolloutConfig:
         num_workers: simulator subprocesses.
         frame_size: rendered frame size fed to the policy.
         video_episodes: MP4 videos of the first K episodes per condition.
+        max_episode_steps: step limit per episode (null: the suite's standard 220/280/300/520).
     """
 
     enabled: bool = False
@@ -240,6 +241,7 @@ class RolloutConfig:
     num_workers: int = 2
     frame_size: int = 224
     video_episodes: int = 1
+    max_episode_steps: int | None = None
 
 
 def _resolve_path(p: str) -> Path:
@@ -357,7 +359,7 @@ def build_callbacks(
                 num_workers=rollout.num_workers,
                 video_episodes=rollout.video_episodes,
                 seed=train.seed,
-                runner_kwargs={"image_size": rollout.frame_size},
+                runner_kwargs={"image_size": rollout.frame_size, "max_steps": rollout.max_episode_steps},
                 # Rollouts only on every `every_n_validations`-th validation (the recipe monitors no rollout
                 # metric, so nothing needs their values carried forward to the other validations).
                 carry_forward=False,
