@@ -149,24 +149,47 @@ def train_run(name, args, dm, seed, steps, extra_cbs, init_from=None, step_offse
     module = make_module(args, seed, steps, init_from)
     L.seed_everything(seed + 1000 * (init_from is not None), workers=True)  # data order of this run
     rec, tl = Recorder(step_offset), TrainLog()
-    cbs = [*extra_cbs, ViewRelianceProbe(draws=args.draws, per_draw=args.per_draw, eps=2 / 255, batch_size=32, seed=0),
-           rec, tl]
+    cbs = [
+        *extra_cbs,
+        ViewRelianceProbe(draws=args.draws, per_draw=args.per_draw, eps=2 / 255, batch_size=32, seed=0),
+        rec,
+        tl,
+    ]
     if save_at:
-        cbs.append(ModelCheckpoint(dirpath=run_dir / "ckpt", save_top_k=-1, every_n_train_steps=save_at,
-                                   filename="step{step:05d}", auto_insert_metric_name=False))
+        cbs.append(
+            ModelCheckpoint(
+                dirpath=run_dir / "ckpt",
+                save_top_k=-1,
+                every_n_train_steps=save_at,
+                filename="step{step:05d}",
+                auto_insert_metric_name=False,
+            )
+        )
     trainer = L.Trainer(
-        max_steps=steps, accelerator="cpu", devices=1, precision="32-true",
-        logger=CSVLogger(run_dir, name="", version="csv"), callbacks=cbs,
-        val_check_interval=args.val_every, check_val_every_n_epoch=None, limit_val_batches=args.val_batches,
-        num_sanity_val_steps=0, enable_progress_bar=False, enable_model_summary=False, log_every_n_steps=5,
-        enable_checkpointing=bool(save_at), default_root_dir=run_dir,
+        max_steps=steps,
+        accelerator="cpu",
+        devices=1,
+        precision="32-true",
+        logger=CSVLogger(run_dir, name="", version="csv"),
+        callbacks=cbs,
+        val_check_interval=args.val_every,
+        check_val_every_n_epoch=None,
+        limit_val_batches=args.val_batches,
+        num_sanity_val_steps=0,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        log_every_n_steps=5,
+        enable_checkpointing=bool(save_at),
+        default_root_dir=run_dir,
     )
     t0 = time.time()
     trainer.fit(module, datamodule=dm)
     wall = time.time() - t0
     means = {k: sum(v) / len(v) for k, v in tl.vals.items() if v}
-    print(f"[{name}] {steps} steps in {wall:.0f}s; late-train means {json.dumps({k: round(v, 4) for k, v in means.items()})}",
-          flush=True)
+    print(
+        f"[{name}] {steps} steps in {wall:.0f}s; late-train means {json.dumps({k: round(v, 4) for k, v in means.items()})}",
+        flush=True,
+    )
     ckpt = None
     if save_at:
         c = sorted((run_dir / "ckpt").glob(f"step{save_at:05d}*.ckpt"))
@@ -180,8 +203,7 @@ def fmt(v):
 
 def table(run) -> str:
     head = "| step | " + " | ".join(s for _, s in KEYS) + " |"
-    lines = [f"**{run['name']}** (seed {run['seed']}, {run['wall']:.0f}s)", "", head,
-             "|" + "---|" * (len(KEYS) + 1)]
+    lines = [f"**{run['name']}** (seed {run['seed']}, {run['wall']:.0f}s)", "", head, "|" + "---|" * (len(KEYS) + 1)]
     for r in run["rows"]:
         lines.append(f"| {int(r['step'])} | " + " | ".join(fmt(r.get(k)) for k, _ in KEYS) + " |")
     return "\n".join(lines)
@@ -193,17 +215,22 @@ def plot(runs, path: Path, k_step: int):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), dpi=80)
-    metrics = [("val/probe/grad_share_third", "input-gradient share of third view"),
-               ("val/probe/blackout_share_third", "black-out loss share of third view"),
-               ("val/probe/d_mean", "d = dloss_third - dloss_wrist (2/255)")]
-    for ax, (k, title) in zip(axes, metrics):
+    fig, axes = plt.subplots(1, 4, figsize=(18, 4.2), dpi=72)
+    metrics = [
+        ("val/probe/grad_share_third", "input-gradient share of third view"),
+        ("val/probe/blackout_dloss_third", "black-out loss increase: third"),
+        ("val/probe/blackout_dloss_wrist", "black-out loss increase: wrist"),
+        ("val/probe/d_mean", "d = dloss_third - dloss_wrist (2/255)"),
+    ]
+    for ax, (k, title) in zip(axes, metrics, strict=True):
         for run in runs:
             xs = [r["step"] for r in run["rows"] if k in r]
             ys = [r[k] for r in run["rows"] if k in r]
             ls = "--" if run["seed"] != 0 else "-"
             ax.plot(xs, ys, ls, marker="o", ms=3, label=run["name"])
         ax.axvline(k_step, color="gray", lw=0.8, ls=":")
+        if "share" in k or "blackout" in k:
+            ax.set_ylim(-0.05, 1.0 if "share" in k else None)
         if "share" in k:
             ax.axhline(0.5, color="k", lw=0.5)
         ax.set_title(title, fontsize=10)
@@ -224,8 +251,12 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=None, help="total optimiser steps per run (N)")
     ap.add_argument("--sft-frac", type=float, default=0.4, help="K/N for the SFT->X continuations")
     ap.add_argument("--eps", type=float, default=8.0, help="Fast-AT l_inf budget in 1/255 units")
-    ap.add_argument("--proprio-dim", type=int, default=0,
-                    help="proprio fed to the head; 0 (default) so the policy must act from the views")
+    ap.add_argument(
+        "--proprio-dim",
+        type=int,
+        default=0,
+        help="proprio fed to the head; 0 (default) so the policy must act from the views",
+    )
     ap.add_argument("--image-size", type=int, default=64)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--lr", type=float, default=1e-3)
@@ -234,7 +265,13 @@ def main(argv=None):
     ap.add_argument("--val-batches", type=int, default=4)
     ap.add_argument("--runs", default=None, help="comma list to run a subset")
     ap.add_argument("--plot", default=str(REPO / "docs/img/reproduction_curves.png"))
+    ap.add_argument("--replot", action="store_true", help="only redraw the plot from <out>/runs.json")
     args = ap.parse_args(argv)
+    if args.replot:
+        runs = json.loads((Path(args.out) / "runs.json").read_text())
+        k0 = min((int(r["rows"][0]["step"]) for r in runs if r["name"].startswith("sft_") and r["rows"]), default=0)
+        plot(runs, Path(args.plot), k0)
+        return 0
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")) or 1)
     n = args.steps or (100 if args.quick else 300)
     k = int(round(args.sft_frac * n))
@@ -248,8 +285,11 @@ def main(argv=None):
         all_runs = ["sft", "at", "sft_swap", "sft_atswap"]
     wanted = args.runs.split(",") if args.runs else all_runs
     Path(args.out).mkdir(parents=True, exist_ok=True)
-    print(f"[setup] N={n} steps, K={k} SFT steps for continuations, val every {args.val_every}, eps={args.eps}/255, "
-          f"ramp {ramp}, batch {args.batch_size}, runs {wanted}", flush=True)
+    print(
+        f"[setup] N={n} steps, K={k} SFT steps for continuations, val every {args.val_every}, eps={args.eps}/255, "
+        f"ramp {ramp}, batch {args.batch_size}, runs {wanted}",
+        flush=True,
+    )
     t_all = time.time()
     dm = build_dm(args)
 
@@ -275,8 +315,18 @@ def main(argv=None):
         elif name == "sft_at":
             runs.append(train_run("sft_at", args, dm, 0, n - k, [at_cb()], init_from=sft["ckpt"], step_offset=k))
         elif name == "sft_swap":
-            runs.append(train_run("sft_swap", args, dm, 0, n - k, [ViewSwapCallback(prob=0.25, schedule_seed=0)],
-                                  init_from=sft["ckpt"], step_offset=k))
+            runs.append(
+                train_run(
+                    "sft_swap",
+                    args,
+                    dm,
+                    0,
+                    n - k,
+                    [ViewSwapCallback(prob=0.25, schedule_seed=0)],
+                    init_from=sft["ckpt"],
+                    step_offset=k,
+                )
+            )
         elif name == "sft_atswap":
             cbs = at_plus_swap(0.75, eps=eps, norm="linf", views="both", ramp_steps=0, log_clean_loss=True)
             runs.append(train_run("sft_atswap", args, dm, 0, n - k, cbs, init_from=sft["ckpt"], step_offset=k))
@@ -290,16 +340,21 @@ def main(argv=None):
     total = time.time() - t_all
 
     out = Path(args.out)
-    md = [f"N={n}, K={k}, eps={args.eps}/255 (Fast-AT l_inf), probe eps 2/255, {args.draws}x{args.per_draw} probe "
-          f"frames, image {args.image_size}px, batch {args.batch_size}, lr {args.lr}; total wall {total:.0f}s", ""]
+    md = [
+        f"N={n}, K={k}, eps={args.eps}/255 (Fast-AT l_inf), probe eps 2/255, {args.draws}x{args.per_draw} probe "
+        f"frames, image {args.image_size}px, batch {args.batch_size}, lr {args.lr}; total wall {total:.0f}s",
+        "",
+    ]
     for run in runs:
         t = table(run)
         print("\n" + t, flush=True)
         md += [t, ""]
         tr = run["train"]
         if "train/at/adv_loss" in tr:
-            line = (f"late-train AT: adv_loss {tr['train/at/adv_loss']:.4f} vs clean_loss "
-                    f"{tr.get('train/at/clean_loss', float('nan')):.4f}")
+            line = (
+                f"late-train AT: adv_loss {tr['train/at/adv_loss']:.4f} vs clean_loss "
+                f"{tr.get('train/at/clean_loss', float('nan')):.4f}"
+            )
             print(line)
             md += [line, ""]
     # final-checkpoint summary

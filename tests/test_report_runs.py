@@ -25,17 +25,42 @@ CONDITIONS = ["clean", "camera", "noise", "blackout_third", "blackout_wrist"]
 
 def _run(tmp_path, name: str, at: bool) -> dict:
     return run(
-        DataConfig(source="synthetic", episodes_per_task=4, frame_size=32, cache_dir=str(tmp_path / "data"),
-                   batch_size=4, num_workers=0, val_fraction=0.25),
+        DataConfig(
+            source="synthetic",
+            episodes_per_task=4,
+            frame_size=32,
+            cache_dir=str(tmp_path / "data"),
+            batch_size=4,
+            num_workers=0,
+            val_fraction=0.25,
+        ),
         ModelConfig(backbone="cnn", image_size=32, hidden_size=32, head_mlp_dim=32, warmup_steps=0),
-        TrainConfig(max_steps=2, effective_batch_size=None, precision="32-true", accelerator="cpu", devices=1,
-                    output_dir=str(tmp_path / "runs"), run_name=name, val_every_n_steps=2,
-                    checkpoint_every_n_steps=2, limit_val_batches=1, log_every_n_steps=1),
+        TrainConfig(
+            max_steps=2,
+            effective_batch_size=None,
+            precision="32-true",
+            accelerator="cpu",
+            devices=1,
+            output_dir=str(tmp_path / "runs"),
+            run_name=name,
+            val_every_n_steps=2,
+            checkpoint_every_n_steps=2,
+            limit_val_batches=1,
+            log_every_n_steps=1,
+        ),
         FastATConfig(enabled=at, eps=4 / 255, ramp_steps=0),
         ViewSwapConfig(),
         ProbeConfig(draws=1, per_draw=4, batch_size=4),
-        RolloutConfig(enabled=True, tasks=[0], init_states=[0], conditions=CONDITIONS, num_workers=1,
-                      frame_size=64, video_episodes=0, max_episode_steps=16),
+        RolloutConfig(
+            enabled=True,
+            tasks=[0],
+            init_states=[0],
+            conditions=CONDITIONS,
+            num_workers=1,
+            frame_size=64,
+            video_episodes=0,
+            max_episode_steps=16,
+        ),
     )
 
 

@@ -103,8 +103,12 @@ def test_worker_crash_exception_and_intervention(expert, tmp_path):
     assert min(policy.seen[killed.key]) > 0.0
     assert stats.restarts == 2
     assert len(load_results(path)) == 3
-    # the failed episodes are recorded as finished: a rerun does not retry them
+    # the failed episodes are recorded as finished: a rerun does not retry them, unless asked to
     assert run_episodes(policy, [killed, bad], num_workers=1, results_path=path)[0].error == r_kill.error
+    policy.killed = True  # do not kill again
+    again = run_episodes(policy, [killed], num_workers=1, results_path=path, retry_errors=True)
+    assert again[0].success and again[0].error == ""
+    assert len(load_results(path)) == 4 and load_results(path)[-1].key == killed.key
 
 
 def test_gymnasium_env_interface_and_video(tmp_path):

@@ -214,8 +214,12 @@ def test_plain_robosuite_task_through_the_same_adapter():
     finally:
         env.close()
     info = TaskInfo("test_lift", 0, "Lift", "lift the red cube", "", 0, 30)
-    register_suite("test_lift", lambda task_id, **kw: SimEnv.from_robosuite("Lift", **{k: kw[k] for k in ("image_size",)}),
-                   num_tasks=1, describe=lambda task_id: info)  # fmt: skip
+    register_suite(
+        "test_lift",
+        lambda task_id, **kw: SimEnv.from_robosuite("Lift", image_size=kw["image_size"]),
+        num_tasks=1,
+        describe=lambda task_id: info,
+    )
     assert task_info("test_lift", 0) == info
     with pytest.raises(ValueError, match="env_name"):
         SimEnv.from_robosuite("NoSuchTask")

@@ -10,9 +10,11 @@ The adapter hides what every evaluation and data-generation loop otherwise repea
 - cost: physics steps never render (``use_camera_obs=False``); frames are rendered only when asked for with
   :meth:`SimEnv.render`, with MSAA and reflections off; ``hard_reset=False`` makes a reset + init state
   0.05-0.5 s instead of 2-6 s;
-- correctness: the render context is made current before every render (a closed env that the GC frees later
-  otherwise detaches a newer env's EGL context and renders return stale frames), and env-shift edits of the
-  model are undone before the next episode (with ``hard_reset=False`` they would otherwise leak into it).
+- correctness: renders never return stale frames (an env freed by the GC later used to delete a newer env's
+  GL framebuffer and detach its EGL context: see :mod:`lightning_vrob.sim._render`); env-shift edits of the
+  model are undone before the next episode (with ``hard_reset=False`` they would otherwise leak into it); and
+  robosuite state that a soft reset keeps (the gripper's command) is cleared, so an episode is bit-identical
+  whatever the env ran before.
 
 Example::
 
@@ -24,10 +26,12 @@ Example::
     state, success = env.step([0, 0, -0.5, 0, 0, 0, -1])
     env.close()
 
-Env shifts (``sim.shifts``) plug in through an object with three hooks, all optional:
-``after_reset(env, rng)`` (edit the model/state after the init state is set, before the wait steps),
-``transform_obs(frames) -> frames`` (on the upright uint8 frames dict ``{"third", "wrist"}``) and
-``transform_instruction(str) -> str``.
+Env shifts (``sim.shifts``) plug in through an object with hooks, all optional:
+``after_reset(env, rng)`` (edit the model/state after the init state is set, before the wait steps; ``env`` is
+the :class:`SimEnv`, whose ``.env`` is the robosuite env), ``transform_obs(frames) -> frames`` (on the upright
+uint8 frames, keyed both by view name ``"third"``/``"wrist"`` and by robosuite observation name
+``"agentview_image"``/``"robot0_eye_in_hand_image"``), ``transform_instruction(str) -> str``, and
+``undo(env)`` (called before the next reset, before the adapter's own snapshot restore).
 """
 
 from __future__ import annotations

@@ -464,7 +464,8 @@ class WaypointExpert:
 
         for a in avoid:  # directions that already failed, and their neighbours
             candidates = [
-                (sc - 0.05 * max(0.0, 1.0 - apart(phi, a) / math.radians(65)), phi, p, z) for sc, phi, p, z in candidates
+                (sc - 0.05 * max(0.0, 1.0 - apart(phi, a) / math.radians(65)), phi, p, z)
+                for sc, phi, p, z in candidates
             ]
         score, close_dir, point_xy, z = max(candidates, key=lambda c: c[0])
         yaw = _grasp_yaw(close_dir)

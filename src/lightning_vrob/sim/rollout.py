@@ -15,8 +15,12 @@
   episodes already there (a torn last line from a killed run is ignored);
 - a worker that raises or dies (segfault, ``os.kill``, out of memory) or stops answering marks its episode failed
   with the reason, is restarted, and the run goes on;
-- results depend only on the spec and the policy: the env side is seeded per episode, so a deterministic policy
-  gives the same results for any ``num_workers``.
+- results depend only on the spec and the policy: the env side is seeded per episode and a reused env starts
+  every episode exactly like a fresh one, so a deterministic policy gives the same results for any
+  ``num_workers`` (randomness inside the policy is the policy's business);
+- workers start from a ``forkserver`` that has imported the simulator stack once (a restart takes ~0.1 s plus
+  the env build); with ``context="spawn"`` a script that calls :func:`run_episodes` needs the usual
+  ``if __name__ == "__main__":`` guard.
 
 What gymnasium provides and what is written here: the per-worker env is a plain ``gymnasium.Env``
 (spaces, ``reset(seed, options)``, ``step``), so it also runs under ``gymnasium.vector.SyncVectorEnv`` /
@@ -518,7 +522,10 @@ class _Pool:
         from lightning_vrob._optional import require
 
         vec_utils = require("gymnasium.vector.utils", "sim", "the rollout workers' shared memory")
-        create_shared_memory, read_from_shared_memory = vec_utils.create_shared_memory, vec_utils.read_from_shared_memory
+        create_shared_memory, read_from_shared_memory = (
+            vec_utils.create_shared_memory,
+            vec_utils.read_from_shared_memory,
+        )
 
         if context == "forkserver":
             # workers fork from a server that has imported the simulator stack once: a (re)started worker is up in
@@ -671,6 +678,7 @@ def run_episodes(
     device: Any = None,
     worker_timeout_s: float = 900.0,
     batch_wait_s: float | None = None,
+    retry_errors: bool = False,
     show_progress: bool = False,
     on_result: Callable[[EpisodeResult], None] | None = None,
     stats: RolloutStats | None = None,
@@ -697,6 +705,8 @@ def run_episodes(
             None adapts it to the measured duration of one policy call (0 never waits, ``inf`` always batches
             every worker that is not resetting).
         show_progress: tqdm bar with the running success rate.
+        retry_errors: on a rerun, run again the episodes recorded with an ``error`` (crash, timeout, exception)
+            instead of returning their failed result; the new result is appended (the last line per key wins).
         on_result: called with each new result (in completion order).
         stats: filled with run counters.
         context: multiprocessing start method: None picks ``forkserver`` (with the simulator modules preloaded)
@@ -747,7 +757,9 @@ def run_episodes(
     done: dict[str, EpisodeResult] = {}
     if results_path is not None:
         for r in load_results(results_path):
-            done[r.key] = r
+            done[r.key] = r  # the last line per key wins
+        if retry_errors:
+            done = {k: r for k, r in done.items() if not r.error}
     todo = [i for i, s in enumerate(specs_list) if s.key not in done]
 
     video_keys: set[str] = set()
