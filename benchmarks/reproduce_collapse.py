@@ -246,7 +246,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="~5 min smoke version (fewer steps, fewer runs)")
     ap.add_argument("--out", default="runs/reproduction")
-    ap.add_argument("--cache-dir", default="/tmp/demo_cache/libero_object_128px")
+    ap.add_argument("--cache-dir", default=str(Path("~/.cache/lightning_vrob/demos/libero_object_128px").expanduser()))
     ap.add_argument("--data", choices=["libero", "synthetic"], default="libero")
     ap.add_argument("--steps", type=int, default=None, help="total optimiser steps per run (N)")
     ap.add_argument("--sft-frac", type=float, default=0.4, help="K/N for the SFT->X continuations")
