@@ -42,12 +42,29 @@ from lightning_vrob.report import (
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-def _episodes(suite: str, condition: str, successes: list[bool], *, step: int | None, errors: dict[int, str] | None = None,
-              task_id: int = 0, seed0: int = 0) -> list[dict]:
+def _episodes(
+    suite: str,
+    condition: str,
+    successes: list[bool],
+    *,
+    step: int | None,
+    errors: dict[int, str] | None = None,
+    task_id: int = 0,
+    seed0: int = 0,
+) -> list[dict]:
     out = []
     for i, s in enumerate(successes):
-        rec = {"suite": suite, "task_id": task_id, "init_state": i, "condition": condition, "seed": seed0 + i,
-               "success": s, "steps": 120 if s else 300, "wall_s": 1.5, "error": (errors or {}).get(i)}
+        rec = {
+            "suite": suite,
+            "task_id": task_id,
+            "init_state": i,
+            "condition": condition,
+            "seed": seed0 + i,
+            "success": s,
+            "steps": 120 if s else 300,
+            "wall_s": 1.5,
+            "error": (errors or {}).get(i),
+        }
         if step is not None:
             rec["global_step"] = step
         out.append(rec)
@@ -65,12 +82,16 @@ def _make_sft(root: Path) -> Path:
     a, b = "libero_object", "libero_spatial"
     step100 = _episodes(a, "clean", [True, False], step=100)
     step200 = (
-        _episodes(a, "clean", [True, True], step=200) + _episodes(b, "clean", [True, False], step=200)
-        + _episodes(a, "camera", [True, False], step=200) + _episodes(b, "camera", [True] + [False] * 7, step=200)
+        _episodes(a, "clean", [True, True], step=200)
+        + _episodes(b, "clean", [True, False], step=200)
+        + _episodes(a, "camera", [True, False], step=200)
+        + _episodes(b, "camera", [True] + [False] * 7, step=200)
         + _episodes(a, "robot", [True, False, False, True], step=200, errors={3: "MujocoException: unstable"})
         + _episodes(b, "noise", [True, True], step=200)
-        + _episodes(a, "blackout_third", [False] * 4, step=200) + _episodes(a, "blackout_wrist", [False] * 4, step=200)
-        + _episodes(a, "blur_third_6", [True, False], step=200) + _episodes(a, "blur_wrist_6", [False, False], step=200)
+        + _episodes(a, "blackout_third", [False] * 4, step=200)
+        + _episodes(a, "blackout_wrist", [False] * 4, step=200)
+        + _episodes(a, "blur_third_6", [True, False], step=200)
+        + _episodes(a, "blur_wrist_6", [False, False], step=200)
     )
     _write_jsonl(run / "eval" / "rollouts_step100.jsonl", step100)
     # torn last line: the evaluator was still writing
@@ -103,10 +124,13 @@ def _make_at(root: Path) -> Path:
     run = root / "at"
     o = "libero_object"
     recs = (
-        _episodes(o, "clean", [True] * 4, step=None) + _episodes(o, "camera", [True] * 9 + [False], step=None)
-        + _episodes(o, "robot", [False] * 4, step=None) + _episodes(o, "noise", [True, True], step=None)
+        _episodes(o, "clean", [True] * 4, step=None)
+        + _episodes(o, "camera", [True] * 9 + [False], step=None)
+        + _episodes(o, "robot", [False] * 4, step=None)
+        + _episodes(o, "noise", [True, True], step=None)
         + _episodes(o, "layout", [True] * 5, step=None)
-        + _episodes(o, "blackout_third", [True] * 4, step=None) + _episodes(o, "blackout_wrist", [False] * 4, step=None)
+        + _episodes(o, "blackout_third", [True] * 4, step=None)
+        + _episodes(o, "blackout_wrist", [False] * 4, step=None)
     )
     _write_jsonl(run / "rollouts.jsonl", recs)
     return run
@@ -140,7 +164,9 @@ def test_success_table_pools_over_suites_and_axes(run_dirs: tuple[Path, Path]) -
 
     md = to_markdown(t)
     lines = md.splitlines()
-    assert lines[0].split("|")[1].strip() == "run" and [c.strip() for c in lines[0].split("|")[2:-1]] == list(TABLE_COLUMNS)
+    assert lines[0].split("|")[1].strip() == "run" and [c.strip() for c in lines[0].split("|")[2:-1]] == list(
+        TABLE_COLUMNS
+    )
     sft_row = [c.strip() for c in lines[2].split("|")[1:-1]]
     assert sft_row == ["sft", "75.0", "20.0", "25.0", "–", "–", "–", "100.0", "–", "31.3"]  # 31.25 rounds half up
     assert "sft (step 200): Original 4, Camera 10, Robot 4, Noise 2, Total 16 over 3/7 axes; 1 crashed" in md
@@ -154,7 +180,9 @@ def test_step_selection(run_dirs: tuple[Path, Path]) -> None:
     t = success_table(runs, step=100)
     assert t.loc["sft", "Original"] == pytest.approx(50.0) and pd.isna(t.loc["sft", "Camera"])
     assert t.loc["at", "Original"] == 100.0  # a run without global_step is one evaluation, used at any step
-    with pytest.raises(ValueError, match=r"step: run 'sft' has no rollouts at global_step 300; its steps are \[100, 200\]"):
+    with pytest.raises(
+        ValueError, match=r"step: run 'sft' has no rollouts at global_step 300; its steps are \[100, 200\]"
+    ):
         success_table(runs, step=300)
 
 
@@ -176,8 +204,15 @@ def test_delta_table(run_dirs: tuple[Path, Path]) -> None:
 
 def test_intervention_table_and_regimes(run_dirs: tuple[Path, Path]) -> None:
     it = intervention_table(load_runs(run_dirs))
-    assert list(it.columns) == ["clean", "blackout_third", "blackout_wrist", "blur_third_6", "blur_wrist_6",
-                                "collapse_index", "regime"]
+    assert list(it.columns) == [
+        "clean",
+        "blackout_third",
+        "blackout_wrist",
+        "blur_third_6",
+        "blur_wrist_6",
+        "collapse_index",
+        "regime",
+    ]
     assert it.loc["sft", "regime"] == "both_needed" and it.loc["sft", "collapse_index"] == 0.0
     assert it.loc["sft", "blur_third_6"] == 50.0 and it.loc["sft", "blur_wrist_6"] == 0.0
     assert it.loc["at", "regime"] == "wrist_dominant" and it.loc["at", "collapse_index"] == pytest.approx(1.0)
@@ -202,9 +237,11 @@ def test_torn_and_invalid_lines_are_tolerated(tmp_path: Path) -> None:
 
 def test_nested_spec_records_and_duplicates(tmp_path: Path) -> None:
     spec = {"suite": "s", "task_id": 1, "init_state": 0, "condition": "camera", "seed": 7}
-    recs = [{"spec": spec, "success": False, "error": None, "global_step": 10},
-            {"spec": spec, "success": True, "error": None, "global_step": 10},  # re-recorded: the last one counts
-            {"spec": {**spec, "seed": 8}, "success": True, "error": None, "global_step": 10}]
+    recs = [
+        {"spec": spec, "success": False, "error": None, "global_step": 10},
+        {"spec": spec, "success": True, "error": None, "global_step": 10},  # re-recorded: the last one counts
+        {"spec": {**spec, "seed": 8}, "success": True, "error": None, "global_step": 10},
+    ]
     _write_jsonl(tmp_path / "x.jsonl", recs)
     run = load_run(tmp_path, name="nested")
     assert run.name == "nested" and len(run.rollouts) == 2 and run.rollouts["success"].all()
@@ -296,8 +333,12 @@ def test_to_markdown_formatting() -> None:
 
 def test_global_step_from_closed_loop_folders_and_mixed_records(tmp_path: Path) -> None:
     run = tmp_path / "cl"
-    _write_jsonl(run / "closed_loop" / "epoch=0-step=50" / "episodes.jsonl", _episodes("s", "clean", [False, True], step=None))
-    _write_jsonl(run / "closed_loop" / "epoch=1-step=100" / "episodes.jsonl", _episodes("s", "clean", [True, True], step=None))
+    _write_jsonl(
+        run / "closed_loop" / "epoch=0-step=50" / "episodes.jsonl", _episodes("s", "clean", [False, True], step=None)
+    )
+    _write_jsonl(
+        run / "closed_loop" / "epoch=1-step=100" / "episodes.jsonl", _episodes("s", "clean", [True, True], step=None)
+    )
     _write_jsonl(run / "extra.jsonl", _episodes("s", "clean", [False], step=None, seed0=9))  # no step anywhere
     data = load_run(run)
     assert data.steps == [50, 100]

@@ -60,7 +60,15 @@ from lightning_vrob.metrics import (
 )
 
 TABLE_COLUMNS: tuple[str, ...] = (
-    "Original", "Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout", "Total",
+    "Original",
+    "Camera",
+    "Robot",
+    "Language",
+    "Light",
+    "Background",
+    "Noise",
+    "Layout",
+    "Total",
 )
 """Columns of the paper's success tables."""
 
@@ -75,7 +83,16 @@ CURVE_METRICS: tuple[str, ...] = ("val/view/collapse_index", "val/probe/grad_sha
 """Logged diagnostics drawn by :func:`plot_curves` (before the rollout success rates)."""
 
 ROLLOUT_FIELDS: tuple[str, ...] = (
-    "suite", "task_id", "init_state", "condition", "seed", "severity", "success", "steps", "wall_s", "error",
+    "suite",
+    "task_id",
+    "init_state",
+    "condition",
+    "seed",
+    "severity",
+    "success",
+    "steps",
+    "wall_s",
+    "error",
     "global_step",
 )
 """Episode fields kept from the JSONL records (missing ones are null)."""
@@ -235,8 +252,9 @@ def _dedupe(df: pd.DataFrame) -> tuple[pd.DataFrame, int]:
     if df.empty:
         return df, 0
     keyed = df[required].notna().all(axis=1)
-    keys = pd.Series(["\x1f".join(map(repr, row)) for row in df[list(_EPISODE_KEY)].itertuples(index=False)],
-                     index=df.index)
+    keys = pd.Series(
+        ["\x1f".join(map(repr, row)) for row in df[list(_EPISODE_KEY)].itertuples(index=False)], index=df.index
+    )
     dup = keyed & keys.duplicated(keep="last")
     return df[~dup], int(dup.sum())
 
@@ -340,7 +358,9 @@ def load_runs(
     """
     if names is not None:
         if len(names) != len(run_dirs):
-            raise ValueError(f"names: expected {len(run_dirs)} names (one per run dir), got {len(names)}: {list(names)}")
+            raise ValueError(
+                f"names: expected {len(run_dirs)} names (one per run dir), got {len(names)}: {list(names)}"
+            )
         if len(set(names)) != len(names):
             raise ValueError(f"names: expected distinct names, got {list(names)}")
     else:
@@ -544,17 +564,27 @@ def to_markdown(df: pd.DataFrame, *, digits: int = 1, signed: bool | None = None
         signed = df.attrs.get("kind") == "delta"
     header = [str(df.index.name or "run"), *(str(c) for c in df.columns)]
     col_digits = [int(df.attrs.get("digits", {}).get(c, digits)) for c in df.columns]
-    body = [[_cell(i, digits, False), *(_cell(v, d, signed) for v, d in zip(row, col_digits, strict=True))]
-            for i, row in zip(df.index, df.itertuples(index=False), strict=True)]
+    body = [
+        [_cell(i, digits, False), *(_cell(v, d, signed) for v, d in zip(row, col_digits, strict=True))]
+        for i, row in zip(df.index, df.itertuples(index=False), strict=True)
+    ]
     numeric = [False] + [pd.api.types.is_numeric_dtype(df[c]) for c in df.columns]
     widths = [max(3, len(h), *(len(r[j]) for r in body)) for j, h in enumerate(header)]
 
     def fmt(cells: list[str]) -> str:
-        return "| " + " | ".join(c.rjust(w) if num else c.ljust(w) for c, w, num in
-                                 zip(cells, widths, numeric, strict=True)) + " |"
+        return (
+            "| "
+            + " | ".join(c.rjust(w) if num else c.ljust(w) for c, w, num in zip(cells, widths, numeric, strict=True))
+            + " |"
+        )
 
-    rule = "|" + "|".join(("-" * (w + 1) + ":") if num else (":" + "-" * (w + 1)) for w, num in
-                          zip(widths, numeric, strict=True)) + "|"
+    rule = (
+        "|"
+        + "|".join(
+            ("-" * (w + 1) + ":") if num else (":" + "-" * (w + 1)) for w, num in zip(widths, numeric, strict=True)
+        )
+        + "|"
+    )
     lines = [fmt(header), rule, *(fmt(r) for r in body)]
     note = _footnote(df) if footnote is None else footnote
     return "\n".join(lines) + (f"\n\n{note}" if note else "")
@@ -626,8 +656,12 @@ def plot_reliance_map(
     ax.axvline(thr, color="0.6", lw=0.8, ls="--")
     ax.axhline(thr, color="0.6", lw=0.8, ls="--")
     lo, hi = thr / 2, (100.0 + thr) / 2  # quadrant centres, away from the corners where points pile up
-    for x, y, txt in ((lo, lo, "both_needed"), (hi, lo, "wrist_dominant"), (lo, hi, "third_dominant"),
-                      (hi, hi, "either_sufficient")):
+    for x, y, txt in (
+        (lo, lo, "both_needed"),
+        (hi, lo, "wrist_dominant"),
+        (lo, hi, "third_dominant"),
+        (hi, hi, "either_sufficient"),
+    ):
         ax.text(x, y, txt, ha="center", va="center", color="0.6", fontsize=10, style="italic", zorder=1)
     shapes: dict[str, str] = {"blackout": "o"}
     run_handles = []
@@ -646,14 +680,20 @@ def plot_reliance_map(
             ax.plot([100 * x for x, _ in blur], [100 * y for _, y in blur], "-", color=color, lw=1.0, alpha=0.6)
         for lab, x, y in points:
             marker = shapes.setdefault(lab, _MARKERS[(len(shapes) - 1) % len(_MARKERS)])
-            ax.scatter([100 * x], [100 * y], marker=marker, s=60, color=color, edgecolor="black", linewidth=0.5, zorder=4)
+            ax.scatter(
+                [100 * x], [100 * y], marker=marker, s=60, color=color, edgecolor="black", linewidth=0.5, zorder=4
+            )
         if points and "clean" in rates:
             c = 100 * rates["clean"]
             ax.scatter([c], [c], marker="*", s=120, color=color, edgecolor="black", linewidth=0.5, zorder=5)
     shape_handles = [Line2D([], [], color="0.4", marker=m, ls="", label=lab) for lab, m in shapes.items()]
     shape_handles.append(Line2D([], [], color="0.4", marker="*", ls="", markersize=10, label="clean (reference)"))
-    fig.legend(handles=[*run_handles, *shape_handles], loc="outside center right", fontsize=8,
-               title="run (regime) / intervention")
+    fig.legend(
+        handles=[*run_handles, *shape_handles],
+        loc="outside center right",
+        fontsize=8,
+        title="run (regime) / intervention",
+    )
     ax.set_xlim(-3, 103)
     ax.set_ylim(-3, 103)
     ax.set_aspect("equal")
@@ -709,7 +749,9 @@ def curve_metrics(runs: Sequence[RunData]) -> list[str]:
     return [*CURVE_METRICS, *(f"val/rollout/{c}/success" for c in sorted(conds, key=_condition_sort_key))]
 
 
-def plot_curves(runs: Sequence[RunData], path: str | Path, metrics: Sequence[str] | None = None, ncols: int = 3) -> Path:
+def plot_curves(
+    runs: Sequence[RunData], path: str | Path, metrics: Sequence[str] | None = None, ncols: int = 3
+) -> Path:
     """Collapse diagnostics and rollout success against the training step, one panel per metric.
 
     Args:
@@ -814,8 +856,9 @@ def write_report(
         _with_counts(inter).to_csv(out / "interventions.csv")
         written["interventions.csv"] = out / "interventions.csv"
     if plots:
-        written["reliance_map.png"] = plot_reliance_map(runs, out / "reliance_map.png", step=step,
-                                                        sufficient_ratio=sufficient_ratio)
+        written["reliance_map.png"] = plot_reliance_map(
+            runs, out / "reliance_map.png", step=step, sufficient_ratio=sufficient_ratio
+        )
         written["curves.png"] = plot_curves(runs, out / "curves.png")
     return written
 
@@ -862,21 +905,46 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run directories (searched recursively)")
-    p.add_argument("--names", nargs="+", metavar="NAME", default=None,
-                   help="run names, one per RUN_DIR (default: the directory names)")
+    p.add_argument(
+        "--names",
+        nargs="+",
+        metavar="NAME",
+        default=None,
+        help="run names, one per RUN_DIR (default: the directory names)",
+    )
     p.add_argument("--baseline", metavar="NAME", default=None, help="run name to compute deltas (pp) against")
-    p.add_argument("--step", type=int, default=None,
-                   help="training step (global_step) of the checkpoint to tabulate (default: each run's latest)")
-    p.add_argument("--suites", nargs="+", metavar="SUITE", default=None,
-                   help="only count rollouts of these suites (e.g. libero_object)")
-    p.add_argument("--out", metavar="DIR", default=None,
-                   help="write table.md, table.csv, deltas.csv, interventions.csv, reliance_map.png, curves.png here")
+    p.add_argument(
+        "--step",
+        type=int,
+        default=None,
+        help="training step (global_step) of the checkpoint to tabulate (default: each run's latest)",
+    )
+    p.add_argument(
+        "--suites",
+        nargs="+",
+        metavar="SUITE",
+        default=None,
+        help="only count rollouts of these suites (e.g. libero_object)",
+    )
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        default=None,
+        help="write table.md, table.csv, deltas.csv, interventions.csv, reliance_map.png, curves.png here",
+    )
     p.add_argument("--no-plots", action="store_true", help="with --out: skip the PNG plots")
-    p.add_argument("--keep-duplicates", action="store_true",
-                   help="count an episode recorded twice (same spec and global_step) twice")
-    p.add_argument("--sufficient-ratio", type=float, default=DEFAULT_SUFFICIENT_RATIO,
-                   help="fraction of clean success a single view must keep to count as sufficient, for the "
-                   f"regime (default: {DEFAULT_SUFFICIENT_RATIO})")
+    p.add_argument(
+        "--keep-duplicates",
+        action="store_true",
+        help="count an episode recorded twice (same spec and global_step) twice",
+    )
+    p.add_argument(
+        "--sufficient-ratio",
+        type=float,
+        default=DEFAULT_SUFFICIENT_RATIO,
+        help="fraction of clean success a single view must keep to count as sufficient, for the "
+        f"regime (default: {DEFAULT_SUFFICIENT_RATIO})",
+    )
     p.add_argument("--quiet", action="store_true", help="do not print the Markdown tables")
     return p
 
@@ -894,8 +962,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.baseline is not None and args.baseline not in [r.name for r in runs]:
             raise ValueError(f"--baseline: no run named {args.baseline!r}; the runs are {[r.name for r in runs]}")
         if args.out is not None:
-            written = write_report(runs, args.out, baseline=args.baseline, step=args.step, plots=not args.no_plots,
-                                   sufficient_ratio=args.sufficient_ratio)
+            written = write_report(
+                runs,
+                args.out,
+                baseline=args.baseline,
+                step=args.step,
+                plots=not args.no_plots,
+                sufficient_ratio=args.sufficient_ratio,
+            )
             md = written["table.md"].read_text(encoding="utf-8").rstrip("\n")
         else:
             md = render_markdown(runs, baseline=args.baseline, step=args.step, sufficient_ratio=args.sufficient_ratio)
