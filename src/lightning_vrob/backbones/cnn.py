@@ -93,17 +93,7 @@ class SmallCNNBackbone(nn.Module):
         self.hidden_size, self.num_queries, self.image_size, self.grid = hidden_size, num_queries, image_size, grid
         self.vocab_buckets = vocab_buckets
         self.encoders = nn.ModuleDict({v: _conv_encoder(hidden_size) for v in VIEW_NAMES})
-        self.view_embed = nn.Parameter(torch.zeros(len(VIEW_NAMES), 1, hidden_size))
-        self.pos_embed = nn.Parameter(torch.randn(1, grid * grid, hidden_size) * 0.02)
-        self.text = nn.EmbeddingBag(vocab_buckets, hidden_size, mode="mean")
-        self.queries = nn.Parameter(torch.randn(1, num_queries, hidden_size) * 0.02)
-        layer = nn.TransformerEncoderLayer(
-            hidden_size, heads, 2 * hidden_size, dropout=0.0, batch_first=True, norm_first=True, activation="gelu"
-        )
-        self.fusion = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
-        self.norm = nn.LayerNorm(hidden_size)
-        self.register_buffer("_mean", torch.tensor(self.MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("_std", torch.tensor(self.STD).view(1, 3, 1, 1), persistent=False)
+        init_query_fusion(self, hidden_size, num_queries, grid, depth, heads, vocab_buckets)
 
     def preprocess(self, x: Tensor) -> Tensor:
         """Resize (bilinear, antialiased) and normalise a raw [0,1] batch (B,3,H,W)."""
@@ -130,3 +120,25 @@ class SmallCNNBackbone(nn.Module):
         text = self.embed_text(list(instruction), tokens[0].device).unsqueeze(1).to(tokens[0].dtype)
         seq = torch.cat([self.queries.expand(b, -1, -1).to(text.dtype), text, *tokens], dim=1)
         return self.norm(self.fusion(seq)[:, : self.num_queries])
+
+
+def init_query_fusion(
+    module: nn.Module, hidden_size: int, num_queries: int, grid: int, depth: int, heads: int, vocab_buckets: int
+) -> None:
+    """Add the fusion parts shared by the two-camera backbones to ``module`` (after its view encoders).
+
+    View and position embeddings of the ``grid x grid`` tokens per view, the hashed bag-of-words text embedding,
+    the learnable action queries, the transformer fusion and the ImageNet normalisation buffers; created in a
+    fixed order so that a seed gives the same initialisation in every backbone using it.
+    """
+    module.view_embed = nn.Parameter(torch.zeros(len(VIEW_NAMES), 1, hidden_size))
+    module.pos_embed = nn.Parameter(torch.randn(1, grid * grid, hidden_size) * 0.02)
+    module.text = nn.EmbeddingBag(vocab_buckets, hidden_size, mode="mean")
+    module.queries = nn.Parameter(torch.randn(1, num_queries, hidden_size) * 0.02)
+    layer = nn.TransformerEncoderLayer(
+        hidden_size, heads, 2 * hidden_size, dropout=0.0, batch_first=True, norm_first=True, activation="gelu"
+    )
+    module.fusion = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
+    module.norm = nn.LayerNorm(hidden_size)
+    module.register_buffer("_mean", torch.tensor(SmallCNNBackbone.MEAN).view(1, 3, 1, 1), persistent=False)
+    module.register_buffer("_std", torch.tensor(SmallCNNBackbone.STD).view(1, 3, 1, 1), persistent=False)

@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lightning_vrob.backbones.cnn import SmallCNNBackbone
+from lightning_vrob.backbones.cnn import SmallCNNBackbone, init_query_fusion
 from lightning_vrob.batch import VIEW_NAMES
 
 MOBILENET_V2_FILE = "mobilenet_v2-b0353104.pth"
@@ -455,17 +455,7 @@ class MobileNetBackbone(nn.Module):
             self.encoders[key] = _ViewEncoder(features, hidden_size)
         self._freeze_encoders()
 
-        self.view_embed = nn.Parameter(torch.zeros(len(VIEW_NAMES), 1, hidden_size))
-        self.pos_embed = nn.Parameter(torch.randn(1, grid * grid, hidden_size) * 0.02)
-        self.text = nn.EmbeddingBag(vocab_buckets, hidden_size, mode="mean")
-        self.queries = nn.Parameter(torch.randn(1, num_queries, hidden_size) * 0.02)
-        layer = nn.TransformerEncoderLayer(
-            hidden_size, heads, 2 * hidden_size, dropout=0.0, batch_first=True, norm_first=True, activation="gelu"
-        )
-        self.fusion = nn.TransformerEncoder(layer, depth, enable_nested_tensor=False)
-        self.norm = nn.LayerNorm(hidden_size)
-        self.register_buffer("_mean", torch.tensor(self.MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("_std", torch.tensor(self.STD).view(1, 3, 1, 1), persistent=False)
+        init_query_fusion(self, hidden_size, num_queries, grid, depth, heads, vocab_buckets)
 
     # ------------------------------------------------------------------ freezing
     def _fixed_bn(self) -> Iterator[nn.BatchNorm2d]:
