@@ -16,23 +16,30 @@ problem with the same exception type:
 - :func:`migrate_state_key` lets checkpoints saved before a callback had its own ``state_key`` load;
 - :func:`validate_name` and :func:`warn_if_metrics_collide` keep several instances' metrics apart;
 - :func:`float32_block` runs a block in true float32 (autocast and TF32 off);
-- :func:`slice_batch`, :func:`concat_batches` and :func:`batch_to_device` handle contract batches.
+- :func:`slice_batch`, :func:`concat_batches` and :func:`batch_to_device` handle contract batches;
+- :class:`NamedCallback` is the base of the callbacks several instances of may share a Trainer (``name``,
+  ``metrics_prefix``, a ``state_key`` from the arguments, legacy keys migrated on load), and
+  :class:`ScheduledCallback` adds the step schedule and micro-batch counter of the callbacks that edit
+  training batches.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping, MutableMapping, Sequence
 from contextlib import contextmanager
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import lightning as L
 import torch
+from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_warn
 from lightning.pytorch.utilities.exceptions import MisconfigurationException
 from torch import Tensor
 from torch.nn.modules.batchnorm import _BatchNorm
+from typing_extensions import override
 
-from lightning_vrob.callbacks._schedule import mix_seed
+from lightning_vrob.attacks import VIEW_SETS, resolve_target_views
+from lightning_vrob.callbacks._schedule import StepSchedule, mix_seed, validate_int
 
 PROTOCOL: dict[str, str] = {
     "action_loss": "action_loss(batch) -> Tensor` (a scalar loss that is differentiable w.r.t. batch['views'])",
@@ -167,6 +174,21 @@ def seeded_generator(cache: dict[torch.device, torch.Generator], device: torch.d
         gen = cache[device] = torch.Generator(device=device)
     gen.manual_seed(mix_seed(*keys))
     return gen
+
+
+def resolve_view_choice(views: object) -> tuple[str, ...]:
+    """The view names of a callback's ``views`` argument: ``"both"``, ``"third"`` or ``"wrist"``.
+
+    Raises:
+        ValueError: any other value (the message names ``views`` and the value).
+
+    Example:
+        >>> resolve_view_choice("wrist")
+        ('wrist',)
+    """
+    if not isinstance(views, str) or views not in VIEW_SETS:
+        raise ValueError(f"views: expected one of {list(VIEW_SETS)}, got {views!r}")
+    return resolve_target_views(views)
 
 
 def loss_of(outputs: Any) -> Tensor | None:
@@ -310,9 +332,83 @@ def batch_to_device(batch: Mapping[str, Any], device: torch.device, float32: boo
     return out
 
 
+class NamedCallback(Callback):
+    """Base of the callbacks that several instances of may share a Trainer, told apart by an optional ``name``.
+
+    Subclasses set :attr:`metrics_root` (e.g. ``"train/at"``), call :func:`validate_name` on their ``name``
+    argument into ``self._name``, build their :attr:`state_key` with :meth:`_named_state_key` and list older keys
+    of their checkpoints in :meth:`_legacy_state_keys`.
+    """
+
+    metrics_root: ClassVar[str] = ""
+    """The prefix of an unnamed instance's metrics."""
+    _name: str | None = None
+
+    @property
+    def metrics_prefix(self) -> str:
+        """``<metrics_root>`` or ``<metrics_root>/<name>``: this instance logs its metrics as ``<metrics_prefix>/...``."""
+        return self.metrics_root if self._name is None else f"{self.metrics_root}/{self._name}"
+
+    def _named_state_key(self, **identity: Any) -> str:
+        """A ``state_key`` from the arguments that tell instances apart, then ``name`` when one was given (so an
+        unnamed instance keeps the key of checkpoints from before callbacks had names)."""
+        named = {} if self._name is None else {"name": self._name}
+        return self._generate_state_key(**identity, **named)
+
+    def _legacy_state_keys(self) -> tuple[str, ...]:
+        """Keys that older checkpoints saved this callback's state under (besides the class name)."""
+        return ()
+
+    @override
+    def on_load_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
+        migrate_state_key(self, checkpoint, *self._legacy_state_keys())
+
+
+class ScheduledCallback(NamedCallback):
+    """A :class:`NamedCallback` active on the optimiser steps of a :class:`StepSchedule`, with seeded per-micro-batch
+    draws: the schedule (as the constructor gave it and as it is now), the ``seed`` and the micro-batch counter,
+    and their part of ``state_dict``/``load_state_dict``."""
+
+    _batches_seen: int = 0
+
+    def _set_schedule(self, prob: float, schedule_offset: float, schedule_seed: int, seed: int) -> None:
+        """Validate and set ``seed`` and the step schedule (the constructor's window is kept for ``state_key``)."""
+        self.seed = self._init_seed = validate_int("seed", seed)
+        self.schedule = StepSchedule(prob, schedule_offset, schedule_seed)
+        self._init_schedule = self.schedule  # the constructor's window: part of state_key, unlike a changed one
+        self._batches_seen = 0
+
+    @property
+    def prob(self) -> float:
+        """Fraction of optimiser steps the callback is active on."""
+        return self.schedule.prob
+
+    def is_active(self, step: int) -> bool:
+        """Whether optimiser step ``step`` is active (the same answer on every rank)."""
+        return self.schedule.active(step)
+
+    def _schedule_state(self) -> dict[str, Any]:
+        """The ``state_dict`` entries of the counter, the seed and the current window."""
+        return {
+            "batches_seen": self._batches_seen,
+            "seed": self.seed,
+            "schedule": [self.schedule.prob, self.schedule.offset],
+        }
+
+    def _load_schedule_state(self, state_dict: Mapping[str, Any]) -> None:
+        """Restore :meth:`_schedule_state` (with defaults, so checkpoints without an entry load)."""
+        self._batches_seen = int(state_dict.get("batches_seen", 0))
+        self.seed = int(state_dict.get("seed", self.seed))
+        # a window changed during the run (CollapseAlarm(action="swap")) is restored with it
+        prob, offset = state_dict.get("schedule", (self.schedule.prob, self.schedule.offset))
+        self.schedule = StepSchedule(float(prob), float(offset), self.schedule.seed)
+
+
 __all__ = [
     "PROTOCOL",
     "MisconfigurationException",
+    "NamedCallback",
+    "ScheduledCallback",
     "check_protocol",
     "batch_to_device",
     "check_strategy",
@@ -322,6 +418,7 @@ __all__ = [
     "loss_of",
     "migrate_state_key",
     "module_mode",
+    "resolve_view_choice",
     "seeded_generator",
     "should_log",
     "slice_batch",

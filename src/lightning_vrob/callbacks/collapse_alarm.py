@@ -24,7 +24,7 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_warn
 from typing_extensions import override
 
-from lightning_vrob.callbacks._common import migrate_state_key, validate_name, warn_if_metrics_collide
+from lightning_vrob.callbacks._common import NamedCallback, validate_name, warn_if_metrics_collide
 from lightning_vrob.callbacks._schedule import StepSchedule, validate_int
 from lightning_vrob.callbacks.fast_at import FastATCallback
 from lightning_vrob.callbacks.view_swap import ViewSwapCallback
@@ -37,7 +37,7 @@ def _peers(trainer: Any, cls: type[_C]) -> list[_C]:
     return [cb for cb in getattr(trainer, "callbacks", []) if isinstance(cb, cls)]
 
 
-class CollapseAlarm(Callback):
+class CollapseAlarm(NamedCallback):
     r"""Warn (and optionally stop training or raise the View Swap probability) when view collapse sets in.
 
     The signal is a third-view *share* read from ``trainer.callback_metrics`` after each validation; by
@@ -93,6 +93,8 @@ class CollapseAlarm(Callback):
         [{'step': 0, 'direction': 'wrist', 'values': {'val/probe/grad_share_third': 0.1}}]
     """
 
+    metrics_root = "val/alarm"
+
     def __init__(
         self,
         monitors: Sequence[str] = ("val/probe/grad_share_third", "val/probe/blackout_share_third"),
@@ -143,28 +145,21 @@ class CollapseAlarm(Callback):
         """One entry per counted validation: ``step``, ``direction`` (None if healthy), ``count``."""
 
     @property
-    def metrics_prefix(self) -> str:
-        """``val/alarm`` or ``val/alarm/<name>``: the streak is logged as ``<metrics_prefix>/consecutive``."""
-        return "val/alarm" if self._name is None else f"val/alarm/{self._name}"
-
-    @property
     @override
     def state_key(self) -> str:
-        named = {} if self._name is None else {"name": self._name}
-        return self._generate_state_key(
+        return self._named_state_key(
             monitors=self._monitors,
             low=self._low,
             high=self._high,
             patience=self._patience,
             require=self._require,
             action=self._action,
-            **named,
         )
 
-    @property
-    def _legacy_state_key_v1(self) -> str:
-        """The key of checkpoints from before ``patience``, ``require`` and ``action`` were part of it."""
-        return self._generate_state_key(monitors=self._monitors, low=self._low, high=self._high)
+    @override
+    def _legacy_state_keys(self) -> tuple[str, ...]:
+        # checkpoints from before ``patience``, ``require`` and ``action`` were part of the key
+        return (self._generate_state_key(monitors=self._monitors, low=self._low, high=self._high),)
 
     @property
     def consecutive(self) -> int:
@@ -281,10 +276,6 @@ class CollapseAlarm(Callback):
         self.history = [dict(h) for h in state_dict.get("history", [])]
         legacy = state_dict.get("schedules", {})
         self._legacy_schedules = {k: (float(v[0]), float(v[1])) for k, v in legacy.items()}
-
-    @override
-    def on_load_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
-        migrate_state_key(self, checkpoint, self._legacy_state_key_v1)
 
 
 def raise_swap_probability(trainer: Any, increment: float, max_prob: float = 1.0) -> list[tuple[float, float]]:

@@ -44,27 +44,27 @@ from typing import Any, Literal
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor
 from typing_extensions import override
 
-from lightning_vrob.attacks import NORMS, VIEW_SETS, perturbation_norms, pgd, resolve_eps, resolve_target_views
+from lightning_vrob.attacks import NORMS, perturbation_norms, pgd, resolve_eps
 from lightning_vrob.batch import replace_views
 from lightning_vrob.callbacks._common import (
+    ScheduledCallback,
     check_protocol,
     check_strategy,
     fork_rng_for,
     loss_of,
-    migrate_state_key,
     module_mode,
+    resolve_view_choice,
     seeded_generator,
     should_log,
     validate_name,
     views_of,
     warn_if_metrics_collide,
 )
-from lightning_vrob.callbacks._schedule import StepSchedule, validate_int
+from lightning_vrob.callbacks._schedule import validate_int
 from lightning_vrob.conditions import VIEW_NAMES
 
 _STREAM_ATTACK = 0xA77AC
@@ -82,7 +82,7 @@ def l2_diameter(shape: tuple[int, ...]) -> float:
     return math.sqrt(math.prod(shape))
 
 
-class FastATCallback(Callback):
+class FastATCallback(ScheduledCallback):
     r"""Fast adversarial training (FGSM with random start, or PGD-k) on the camera views.
 
     On each adversarial step the views of the batch are replaced by ``clip(x + delta)`` where ``delta`` starts
@@ -174,6 +174,8 @@ class FastATCallback(Callback):
     apart.
     """
 
+    metrics_root = "train/at"
+
     def __init__(
         self,
         eps: float | Mapping[str, float] = 1 / 255,
@@ -198,9 +200,7 @@ class FastATCallback(Callback):
         self._name = validate_name(name)
         if norm not in NORMS:
             raise ValueError(f"norm: expected one of {list(NORMS)}, got {norm!r}")
-        if not isinstance(views, str) or views not in VIEW_SETS:
-            raise ValueError(f"views: expected one of {list(VIEW_SETS)}, got {views!r}")
-        self.target_views = resolve_target_views(views)
+        self.target_views = resolve_view_choice(views)
         if isinstance(eps, Mapping):
             unknown = sorted(set(eps) - set(VIEW_NAMES))
             if unknown:
@@ -222,9 +222,7 @@ class FastATCallback(Callback):
         self.norm = norm
         self.views = views
         self.ramp_steps = validate_int("ramp_steps", ramp_steps, minimum=0)
-        self.seed = self._init_seed = validate_int("seed", seed)
-        self.schedule = StepSchedule(prob, schedule_offset, schedule_seed)
-        self._init_schedule = self.schedule  # the constructor's window: part of state_key, unlike a changed one
+        self._set_schedule(prob, schedule_offset, schedule_seed, seed)
         if model_mode not in ("train", "eval"):
             raise ValueError(f"model_mode: expected 'train' or 'eval', got {model_mode!r}")
         self.model_mode: Literal["train", "eval"] = model_mode
@@ -239,7 +237,6 @@ class FastATCallback(Callback):
             raise ValueError(f"guard_ratio: expected a number in [0, 1], got {guard_ratio!r}")
         self.guard_ratio = float(guard_ratio)
 
-        self._batches_seen = 0
         self._generators: dict[torch.device, torch.Generator] = {}
         self._active_batch = False
         self._log_now = True
@@ -248,20 +245,9 @@ class FastATCallback(Callback):
         self.last_guard: dict[str, float] | None = None  # the latest guard measurements (for inspection)
 
     @property
-    def prob(self) -> float:
-        """Fraction of optimiser steps that are adversarial."""
-        return self.schedule.prob
-
-    @property
-    def metrics_prefix(self) -> str:
-        """``train/at`` or ``train/at/<name>``: the logged metrics are ``<metrics_prefix>/eps`` etc."""
-        return "train/at" if self._name is None else f"train/at/{self._name}"
-
-    @property
     @override
     def state_key(self) -> str:
-        named = {} if self._name is None else {"name": self._name}
-        return self._generate_state_key(
+        return self._named_state_key(
             views=self.views,
             norm=self.norm,
             eps=self._eps,
@@ -269,7 +255,6 @@ class FastATCallback(Callback):
             prob=self._init_schedule.prob,
             schedule_offset=self._init_schedule.offset,
             seed=self._init_seed,
-            **named,
         )
 
     # ------------------------------------------------------------------------------------------- public
@@ -286,10 +271,6 @@ class FastATCallback(Callback):
             return {v: e if self.steps == 1 else 2.5 * e / self.steps for v, e in eps_now.items()}
         f = 1.0 if self.ramp_steps == 0 else min(1.0, max(step, 0) / self.ramp_steps)
         return {v: a * f for v, a in self._alpha.items()}
-
-    def is_active(self, step: int) -> bool:
-        """Whether optimiser step ``step`` is adversarial (the same answer on every rank)."""
-        return self.schedule.active(step)
 
     # ------------------------------------------------------------------------------------------- hooks
 
@@ -468,26 +449,12 @@ class FastATCallback(Callback):
 
     @override
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "version": 1,
-            "batches_seen": self._batches_seen,
-            "seed": self.seed,
-            "guard_next": self._guard_next_step,
-            "schedule": [self.schedule.prob, self.schedule.offset],
-        }
+        return {"version": 1, **self._schedule_state(), "guard_next": self._guard_next_step}
 
     @override
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self._batches_seen = int(state_dict.get("batches_seen", 0))
-        self.seed = int(state_dict.get("seed", self.seed))
+        self._load_schedule_state(state_dict)  # with the window CollapseAlarm(action="swap") may have shrunk
         self._guard_next_step = int(state_dict.get("guard_next", 0))
-        # a window changed during the run (CollapseAlarm(action="swap") shrinks AT's) is restored with it
-        prob, offset = state_dict.get("schedule", (self.schedule.prob, self.schedule.offset))
-        self.schedule = StepSchedule(float(prob), float(offset), self.schedule.seed)
-
-    @override
-    def on_load_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
-        migrate_state_key(self, checkpoint)
 
     def __repr__(self) -> str:
         return (

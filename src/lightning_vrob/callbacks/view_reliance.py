@@ -32,7 +32,6 @@ from typing import Any, Literal
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch import Tensor
 from torch.utils.data import Dataset, default_collate
@@ -42,12 +41,12 @@ from typing_extensions import override
 from lightning_vrob.attacks import NORMS, fgsm_rs
 from lightning_vrob.batch import replace_views, validate_batch
 from lightning_vrob.callbacks._common import (
+    NamedCallback,
     batch_to_device,
     check_protocol,
     concat_batches,
     float32_block,
     fork_rng_for,
-    migrate_state_key,
     module_mode,
     slice_batch,
     validate_name,
@@ -99,7 +98,7 @@ def _compact_views(batch: dict[str, Any]) -> dict[str, Any]:
     return replace_views(batch, views)
 
 
-class ViewRelianceProbe(Callback):
+class ViewRelianceProbe(NamedCallback):
     r"""Per-view sensitivity, input-gradient share and black-out loss on a fixed probe set, every validation.
 
     The probe set is fixed at ``setup``: ``draws`` independent draws of ``per_draw`` frames (paper: 3 x 128
@@ -207,6 +206,8 @@ class ViewRelianceProbe(Callback):
         ['val/probe/grad_share_third']
     """
 
+    metrics_root = _PREFIX
+
     def __init__(
         self,
         dataset: Dataset | Sequence[Mapping[str, Any]] | None = None,
@@ -276,32 +277,25 @@ class ViewRelianceProbe(Callback):
         ``blackout_wrist``, ``clean`` (CPU float64, in probe-set order of the local shard)."""
 
     @property
-    def metrics_prefix(self) -> str:
-        """``val/probe`` or ``val/probe/<name>``: the logged metrics are ``<metrics_prefix>/d_mean`` etc."""
-        return _PREFIX if self._name is None else f"{_PREFIX}/{self._name}"
-
-    @property
     @override
     def state_key(self) -> str:
-        named = {} if self._name is None else {"name": self._name}
-        return self._generate_state_key(
+        return self._named_state_key(
             draws=self._draws,
             per_draw=self._per_draw,
             eps=self._eps,
             alpha=self._alpha,
             norm=self._norm,
             seed=self._seed,
-            **named,
         )
 
     def _logged(self, values: Mapping[str, float]) -> dict[str, float]:
         """The statistics under this instance's metric names (``history`` keeps the canonical ones)."""
         return {self.metrics_prefix + k[len(_PREFIX) :]: float(v) for k, v in values.items()}
 
-    @property
-    def _legacy_state_key_v1(self) -> str:
-        """The key of checkpoints from before ``alpha`` and ``norm`` were part of it."""
-        return self._generate_state_key(draws=self._draws, per_draw=self._per_draw, eps=self._eps, seed=self._seed)
+    @override
+    def _legacy_state_keys(self) -> tuple[str, ...]:
+        # checkpoints from before ``alpha`` and ``norm`` were part of the key
+        return (self._generate_state_key(draws=self._draws, per_draw=self._per_draw, eps=self._eps, seed=self._seed),)
 
     # ------------------------------------------------------------------------------------------ probe set
     def _source(self, trainer: L.Trainer) -> Any:
@@ -643,10 +637,6 @@ class ViewRelianceProbe(Callback):
             self._restored_items = restored
             if restored != self._items:  # built at setup from this run's seed and data: probe the checkpoint's
                 self._built = None
-
-    @override
-    def on_load_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
-        migrate_state_key(self, checkpoint, self._legacy_state_key_v1)
 
 
 __all__ = ["PROBE_METRICS", "CollapseAlarm", "ViewRelianceProbe", "raise_swap_probability"]

@@ -31,15 +31,15 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_warn
 from typing_extensions import override
 
-from lightning_vrob.attacks import VIEW_SETS, resolve_target_views
 from lightning_vrob.callbacks._common import (
-    migrate_state_key,
+    ScheduledCallback,
+    resolve_view_choice,
     should_log,
     validate_name,
     views_of,
     warn_if_metrics_collide,
 )
-from lightning_vrob.callbacks._schedule import StepSchedule, mix_seed, validate_int, validate_prob
+from lightning_vrob.callbacks._schedule import mix_seed, validate_prob
 from lightning_vrob.callbacks.fast_at import FastATCallback
 from lightning_vrob.conditions import VIEW_NAMES
 from lightning_vrob.views import dropout_views, swap_views
@@ -48,7 +48,7 @@ _STREAM_SWAP = 0x5AA9
 MODES = ("swap", "dropout", "noise")
 
 
-class ViewSwapCallback(Callback):
+class ViewSwapCallback(ScheduledCallback):
     r"""Replace one view per sample by the same view of another sample (or black it out) on a fraction of steps.
 
     Logged on the steps the trainer writes to its loggers (``log_every_n_steps``): ``train/swap/active`` (0/1)
@@ -92,6 +92,8 @@ class ViewSwapCallback(Callback):
     ValueError: mode: expected one of ['swap', 'dropout', 'noise'], got 'shuffle'
     """
 
+    metrics_root = "train/swap"
+
     def __init__(
         self,
         prob: float = 0.25,
@@ -108,50 +110,29 @@ class ViewSwapCallback(Callback):
         self._name = validate_name(name)
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {list(MODES)}, got {mode!r}")
-        if not isinstance(views, str) or views not in VIEW_SETS:
-            raise ValueError(f"views: expected one of {list(VIEW_SETS)}, got {views!r}")
+        self.target_views = resolve_view_choice(views)
         self.mode = mode
         self.views = views
-        self.target_views = resolve_target_views(views)
         self.sample_prob = validate_prob("sample_prob", sample_prob)
-        self.seed = self._init_seed = validate_int("seed", seed)
-        self.schedule = StepSchedule(prob, schedule_offset, schedule_seed)
-        self._init_schedule = self.schedule  # the constructor's window: part of state_key, unlike a changed one
-        self._batches_seen = 0
+        self._set_schedule(prob, schedule_offset, schedule_seed, seed)
         self._warned_single = False
-
-    @property
-    def prob(self) -> float:
-        """Fraction of optimiser steps with a view intervention."""
-        return self.schedule.prob
-
-    @property
-    def metrics_prefix(self) -> str:
-        """``train/swap`` or ``train/swap/<name>``: the logged metrics are ``<metrics_prefix>/active`` etc."""
-        return "train/swap" if self._name is None else f"train/swap/{self._name}"
 
     @property
     @override
     def state_key(self) -> str:
-        named = {} if self._name is None else {"name": self._name}
-        return self._generate_state_key(
+        return self._named_state_key(
             mode=self.mode,
             views=self.views,
             prob=self._init_schedule.prob,
             schedule_offset=self._init_schedule.offset,
             sample_prob=self.sample_prob,
             seed=self._init_seed,
-            **named,
         )
 
     @override
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         if stage == "fit":
             warn_if_metrics_collide(trainer, self)
-
-    def is_active(self, step: int) -> bool:
-        """Whether optimiser step ``step`` gets a view intervention (the same answer on every rank)."""
-        return self.schedule.active(step)
 
     @override
     def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any, batch_idx: int):
@@ -192,26 +173,12 @@ class ViewSwapCallback(Callback):
 
     @override
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "version": 1,
-            "batches_seen": self._batches_seen,
-            "seed": self.seed,
-            "warned": self._warned_single,
-            "schedule": [self.schedule.prob, self.schedule.offset],
-        }
+        return {"version": 1, **self._schedule_state(), "warned": self._warned_single}
 
     @override
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self._batches_seen = int(state_dict.get("batches_seen", 0))
-        self.seed = int(state_dict.get("seed", self.seed))
+        self._load_schedule_state(state_dict)  # with the probability CollapseAlarm(action="swap") may have raised
         self._warned_single = bool(state_dict.get("warned", False))
-        # a probability raised during the run (CollapseAlarm(action="swap")) is restored with it
-        prob, offset = state_dict.get("schedule", (self.schedule.prob, self.schedule.offset))
-        self.schedule = StepSchedule(float(prob), float(offset), self.schedule.seed)
-
-    @override
-    def on_load_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
-        migrate_state_key(self, checkpoint)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(prob={self.prob}, mode={self.mode!r}, views={self.views!r})"
