@@ -24,8 +24,9 @@ from typing_extensions import override
 from lightning_vrob.batch import VIEW_NAMES
 from lightning_vrob.data.augment import check_shift
 from lightning_vrob.data.augment import random_shift as shift_images
-from lightning_vrob.data.dataset import EpisodeInfo, EpisodeSource, MultiViewChunkDataset
+from lightning_vrob.data.dataset import MultiViewChunkDataset
 from lightning_vrob.data.sampling import ResumableDataLoader, ResumableShuffleSampler, stream_seed
+from lightning_vrob.data.sources import EpisodeInfo, EpisodeSource
 from lightning_vrob.data.stats import ActionStats, as_action_stats, check_norm_mode
 
 _SHIFT_STREAM = 1

@@ -201,9 +201,22 @@ class ActionStats:
         self._mask_cache["params"] = (scale, offset, mask, const)
         return self._mask_cache["params"]
 
-    def _check(self, x: np.ndarray | Tensor, what: str) -> None:
+    def _checked_copy_if_none(self, x: ArrayT, what: str) -> ArrayT | None:
+        """Check the last dimension of ``x``; in mode ``none`` (the identity map) return a copy of it, else None."""
         if x.shape[-1] != self.dim:
             raise ValueError(f"{what}: expected last dimension {self.dim}, got shape {tuple(x.shape)}")
+        if self.mode == "none":
+            return x.clone() if isinstance(x, Tensor) else np.array(x, copy=True)
+        return None
+
+    def _tensor_params(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, dict[str, Any]]:
+        """:meth:`_params` as tensors on ``x``'s device, scale and offset in its float dtype (else float32), and
+        those ``dtype``/``device`` keywords."""
+        scale, offset, mask, const = self._params()
+        kw = {"dtype": x.dtype if x.is_floating_point() else torch.float32, "device": x.device}
+        s, o = torch.as_tensor(scale, **kw), torch.as_tensor(offset, **kw)
+        m, c = torch.as_tensor(mask, device=x.device), torch.as_tensor(const, device=x.device)
+        return s, o, m, c, kw
 
     # ------------------------------------------------------------------ mapping
     def normalize(self, x: ArrayT) -> ArrayT:
@@ -212,19 +225,17 @@ class ActionStats:
         Raises:
             ValueError: the last dimension of ``x`` is not D.
         """
-        self._check(x, "normalize")
-        if self.mode == "none":
-            return x.clone() if isinstance(x, Tensor) else np.array(x, copy=True)
-        scale, offset, mask, const = self._params()
+        same = self._checked_copy_if_none(x, "normalize")
+        if same is not None:
+            return same
         clip = self.mode in ("bounds_q99", "bounds")
         if isinstance(x, Tensor):
-            kw = {"dtype": x.dtype if x.is_floating_point() else torch.float32, "device": x.device}
-            s, o = torch.as_tensor(scale, **kw), torch.as_tensor(offset, **kw)
-            m, c = torch.as_tensor(mask, device=x.device), torch.as_tensor(const, device=x.device)
+            s, o, m, c, _ = self._tensor_params(x)
             y = (x - o) / s
             if clip:
                 y = torch.where(m, y.clamp(-1.0, 1.0), y)
             return torch.where(c, torch.zeros_like(y), y)
+        scale, offset, mask, const = self._params()
         xf = np.asarray(x)
         dtype = xf.dtype if np.issubdtype(xf.dtype, np.floating) else np.float32
         y = ((xf - offset) / scale).astype(dtype, copy=False)
@@ -242,19 +253,17 @@ class ActionStats:
         Raises:
             ValueError: the last dimension of ``y`` is not D.
         """
-        self._check(y, "unnormalize")
-        if self.mode == "none":
-            return y.clone() if isinstance(y, Tensor) else np.array(y, copy=True)
-        scale, offset, mask, const = self._params()
+        same = self._checked_copy_if_none(y, "unnormalize")
+        if same is not None:
+            return same
         clip = clip and self.mode in ("bounds_q99", "bounds")
         lo = self.q01 if self.mode == "bounds_q99" else self.min
         if isinstance(y, Tensor):
-            kw = {"dtype": y.dtype if y.is_floating_point() else torch.float32, "device": y.device}
-            s, o = torch.as_tensor(scale, **kw), torch.as_tensor(offset, **kw)
-            m, c = torch.as_tensor(mask, device=y.device), torch.as_tensor(const, device=y.device)
+            s, o, m, c, kw = self._tensor_params(y)
             yy = torch.where(m, y.clamp(-1.0, 1.0), y) if clip else y
             x = yy * s + o
             return torch.where(c, torch.as_tensor(lo, **kw).expand_as(x), x)
+        scale, offset, mask, const = self._params()
         ya = np.asarray(y)
         dtype = ya.dtype if np.issubdtype(ya.dtype, np.floating) else np.float32
         if clip:
