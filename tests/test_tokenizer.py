@@ -65,6 +65,24 @@ def test_special_tokens_are_single_tokens(tok):
     assert tok.decode(ids, skip_special_tokens=True) == "open the drawer"
 
 
+def test_ordinary_added_tokens_are_the_tool_fim_and_think_tags():
+    # Qwen's tokenizer config marks these 12 added tokens as not special (decode(skip_special_tokens=True) keeps them)
+    assert tokmod._NON_SPECIAL_ADDED == {
+        "<tool_call>",
+        "</tool_call>",
+        "<tool_response>",
+        "</tool_response>",
+        "<think>",
+        "</think>",
+        "<|fim_prefix|>",
+        "<|fim_middle|>",
+        "<|fim_suffix|>",
+        "<|fim_pad|>",
+        "<|repo_name|>",
+        "<|file_sep|>",
+    }
+
+
 def test_query_marker_token_counts(tok, capsys):
     counts = marker_token_counts(tok, ["<|action|>", "<action>", "\U0001f50d", "<|image_pad|>"], warn=False)
     with capsys.disabled():

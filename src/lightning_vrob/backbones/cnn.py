@@ -77,17 +77,7 @@ class SmallCNNBackbone(nn.Module):
         vocab_buckets: int = 4096,
     ) -> None:
         super().__init__()
-        for name, val in (
-            ("hidden_size", hidden_size),
-            ("num_queries", num_queries),
-            ("image_size", image_size),
-            ("grid", grid),
-            ("depth", depth),
-            ("heads", heads),
-            ("vocab_buckets", vocab_buckets),
-        ):
-            if not isinstance(val, int) or val < 1:
-                raise ValueError(f"{name}: expected a positive int, got {val!r}")
+        check_fusion_sizes(hidden_size, num_queries, image_size, grid, depth, heads, vocab_buckets)
         if hidden_size % heads or hidden_size % 4:
             raise ValueError(f"hidden_size: expected a multiple of heads ({heads}) and of 4, got {hidden_size}")
         self.hidden_size, self.num_queries, self.image_size, self.grid = hidden_size, num_queries, image_size, grid
@@ -120,6 +110,34 @@ class SmallCNNBackbone(nn.Module):
         text = self.embed_text(list(instruction), tokens[0].device).unsqueeze(1).to(tokens[0].dtype)
         seq = torch.cat([self.queries.expand(b, -1, -1).to(text.dtype), text, *tokens], dim=1)
         return self.norm(self.fusion(seq)[:, : self.num_queries])
+
+
+def check_fusion_sizes(
+    hidden_size: int, num_queries: int, image_size: int, grid: int, depth: int, heads: int, vocab_buckets: int
+) -> None:
+    """Check the sizes of a two-camera backbone with :func:`init_query_fusion`: each a positive int (not a bool).
+
+    Raises:
+        ValueError: naming the first size that is not, and its value.
+
+    Example:
+        >>> check_fusion_sizes(128, 8, 128, 4, 2, 4, 0)
+        Traceback (most recent call last):
+        ...
+        ValueError: vocab_buckets: expected a positive int, got 0
+    """
+    sizes = {
+        "hidden_size": hidden_size,
+        "num_queries": num_queries,
+        "image_size": image_size,
+        "grid": grid,
+        "depth": depth,
+        "heads": heads,
+        "vocab_buckets": vocab_buckets,
+    }
+    for name, val in sizes.items():
+        if isinstance(val, bool) or not isinstance(val, int) or val < 1:
+            raise ValueError(f"{name}: expected a positive int, got {val!r}")
 
 
 def init_query_fusion(

@@ -44,7 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from lightning_vrob.backbones.cnn import SmallCNNBackbone, init_query_fusion
+from lightning_vrob.backbones.cnn import SmallCNNBackbone, check_fusion_sizes, init_query_fusion
 from lightning_vrob.batch import VIEW_NAMES
 
 MOBILENET_V2_FILE = "mobilenet_v2-b0353104.pth"
@@ -462,17 +462,7 @@ class MobileNetBackbone(nn.Module):
         wheel_dir: str | os.PathLike[str] | None = None,
     ) -> None:
         super().__init__()
-        for name, val in (
-            ("hidden_size", hidden_size),
-            ("num_queries", num_queries),
-            ("image_size", image_size),
-            ("grid", grid),
-            ("depth", depth),
-            ("heads", heads),
-            ("vocab_buckets", vocab_buckets),
-        ):
-            if isinstance(val, bool) or not isinstance(val, int) or val < 1:
-                raise ValueError(f"{name}: expected a positive int, got {val!r}")
+        check_fusion_sizes(hidden_size, num_queries, image_size, grid, depth, heads, vocab_buckets)
         if hidden_size % heads:
             raise ValueError(f"hidden_size: expected a multiple of heads ({heads}), got {hidden_size}")
         if image_size < 32:

@@ -73,22 +73,10 @@ QWEN3_5_SPECIAL_TOKENS: tuple[str, ...] = (
 QWEN3_5_VOCAB_SIZE = QWEN3_5_NUM_BASE_TOKENS + len(QWEN3_5_SPECIAL_TOKENS)
 """Number of tokens of the Qwen3.5 tokenizer (248,077); the model's embedding is padded to 248,320 rows."""
 
-# Added tokens that Qwen's tokenizer configs mark as ordinary (kept by ``decode(skip_special_tokens=True)``).
+# Added tokens that Qwen's tokenizer configs mark as ordinary (kept by ``decode(skip_special_tokens=True)``): the
+# contiguous ids from <tool_call> to </think> (the tool-call, fill-in-the-middle, tool-response and think tags).
 _NON_SPECIAL_ADDED = frozenset(
-    {
-        "<tool_call>",
-        "</tool_call>",
-        "<tool_response>",
-        "</tool_response>",
-        "<think>",
-        "</think>",
-        "<|fim_prefix|>",
-        "<|fim_middle|>",
-        "<|fim_suffix|>",
-        "<|fim_pad|>",
-        "<|repo_name|>",
-        "<|file_sep|>",
-    }
+    QWEN3_5_SPECIAL_TOKENS[QWEN3_5_SPECIAL_TOKENS.index("<tool_call>") : QWEN3_5_SPECIAL_TOKENS.index("</think>") + 1]
 )
 
 QWEN3_5_PRETOKENIZE_REGEX = (
