@@ -19,8 +19,9 @@ from __future__ import annotations
 import math
 import weakref
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -151,6 +152,17 @@ def subtree_bodies(model: Any, root: int) -> set[int]:
     return out
 
 
+class OrientedBox(NamedTuple):
+    """The horizontal bounding box of points along direction ``u = (cos phi, sin phi)`` and ``v`` across it."""
+
+    phi: float
+    u: np.ndarray  # (2,)
+    v: np.ndarray  # (2,)
+    width: float  # extent along u
+    length: float  # extent along v
+    center: np.ndarray  # (2,) xy
+
+
 @dataclass
 class Shape:
     """World-frame collision geometry of one body subtree: corner points and their bounds."""
@@ -169,19 +181,23 @@ class Shape:
     def center_xy(self) -> np.ndarray:
         return (self.lo[:2] + self.hi[:2]) / 2.0
 
-    def narrowest(self) -> tuple[float, float, np.ndarray]:
-        """(width along the narrowest horizontal direction, its angle, centre xy of that oriented box)."""
+    def oriented_boxes(self, step_deg: int) -> Iterator[OrientedBox]:
+        """The horizontal bounding box of the points along each direction ``0, step_deg, ... < 180`` degrees."""
         xy = self.points[:, :2]
-        best = (math.inf, 0.0, self.center_xy)
-        for deg in range(0, 180, 3):
+        for deg in range(0, 180, step_deg):
             phi = math.radians(deg)
             u = np.array([math.cos(phi), math.sin(phi)])
             v = np.array([-u[1], u[0]])
             pu, pv = xy @ u, xy @ v
-            width = float(pu.max() - pu.min())
-            if width < best[0] - 1e-6:
-                center = u * (pu.max() + pu.min()) / 2 + v * (pv.max() + pv.min()) / 2
-                best = (width, phi, center)
+            center = u * (pu.max() + pu.min()) / 2 + v * (pv.max() + pv.min()) / 2
+            yield OrientedBox(phi, u, v, float(pu.max() - pu.min()), float(pv.max() - pv.min()), center)
+
+    def narrowest(self) -> tuple[float, float, np.ndarray]:
+        """(width along the narrowest horizontal direction, its angle, centre xy of that oriented box)."""
+        best = (math.inf, 0.0, self.center_xy)
+        for box in self.oriented_boxes(3):
+            if box.width < best[0] - 1e-6:
+                best = (box.width, box.phi, box.center)
         return best
 
 

@@ -218,25 +218,18 @@ class Scene:
         candidates: list[tuple[float, float, np.ndarray, float]] = []  # (score, close_dir, point_xy, z)
         if width <= MAX_GRIPPER_WIDTH:
             z = max(float(hi[2]) - min(0.03, 0.45 * height), float(lo[2]) + 0.008)
-            xy = shape.points[:, :2]
-            for deg in range(0, 180, 10):
-                phi = math.radians(deg)
-                u = np.array([math.cos(phi), math.sin(phi)])
-                v = np.array([-u[1], u[0]])
-                pu, pv = xy @ u, xy @ v
-                w = float(pu.max() - pu.min())
-                if w > MAX_GRIPPER_WIDTH:
+            for box in shape.oriented_boxes(10):
+                if box.width > MAX_GRIPPER_WIDTH:
                     continue
-                center = u * (pu.max() + pu.min()) / 2 + v * (pv.max() + pv.min()) / 2
-                reach = max(0.0, float(pv.max() - pv.min()) / 2 - 0.02)  # slide along long objects, off a neighbour
+                reach = max(0.0, box.length / 2 - 0.02)  # slide along long objects, off a neighbour
                 for shift in sorted({0.0, -min(reach, 0.015), min(reach, 0.015), -reach, reach}):
-                    point = center + v * shift
+                    point = box.center + box.v * shift
                     score = (
-                        min(self.clearance(neighbours, point, phi, z), 0.03)
-                        - 0.2 * max(w - width, 0.0)
+                        min(self.clearance(neighbours, point, box.phi, z), 0.03)
+                        - 0.2 * max(box.width - width, 0.0)
                         - 0.05 * abs(shift)
                     )
-                    candidates.append((score, phi, point, z))
+                    candidates.append((score, box.phi, point, z))
         else:  # rim grasp, fingers across the wall, on the side with room and the least wrist rotation
             c = shape.center_xy
             rel = shape.points[:, :2] - c

@@ -18,7 +18,7 @@ import ast
 import os
 import re
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from importlib.util import find_spec
 from pathlib import Path
@@ -317,20 +317,25 @@ def _const_str(node: ast.AST, obj_name: str | None) -> str | None:
     return None
 
 
-def _object_asset_registry(objects_dir: Path) -> dict[str, list[str]]:
-    """Registered object category -> candidate asset XML paths (relative to the assets root), read with ast."""
-    classes: dict[str, ast.ClassDef] = {}
-    registered: list[str] = []
-    for py in sorted(objects_dir.glob("*.py")):
+def _module_classes(directory: Path) -> Iterator[ast.ClassDef]:
+    """The top-level class definitions of the ``*.py`` files of ``directory`` (in file order; files that do not
+    parse are skipped), read with ast so that nothing of the package is imported."""
+    for py in sorted(directory.glob("*.py")):
         try:
             tree = ast.parse(py.read_text(encoding="utf-8", errors="replace"))
         except SyntaxError:
             continue
-        for node in tree.body:
-            if isinstance(node, ast.ClassDef):
-                classes[node.name] = node
-                if any(isinstance(d, ast.Name) and d.id == "register_object" for d in node.decorator_list):
-                    registered.append(node.name)
+        yield from (node for node in tree.body if isinstance(node, ast.ClassDef))
+
+
+def _object_asset_registry(objects_dir: Path) -> dict[str, list[str]]:
+    """Registered object category -> candidate asset XML paths (relative to the assets root), read with ast."""
+    classes: dict[str, ast.ClassDef] = {}
+    registered: list[str] = []
+    for node in _module_classes(objects_dir):
+        classes[node.name] = node
+        if any(isinstance(d, ast.Name) and d.id == "register_object" for d in node.decorator_list):
+            registered.append(node.name)
 
     def default_obj_name(cls: ast.ClassDef) -> str | None:
         for item in cls.body:
@@ -367,26 +372,19 @@ def _object_asset_registry(objects_dir: Path) -> dict[str, list[str]]:
 def _problem_registry(problems_dir: Path) -> dict[str, dict[str, str]]:
     """Problem class (lower case) -> ``scene_xml`` / ``floor_style`` / ``wall_style`` (inherited), read with ast."""
     raw: dict[str, tuple[list[str], dict[str, str]]] = {}
-    for py in sorted(problems_dir.glob("*.py")):
-        try:
-            tree = ast.parse(py.read_text(encoding="utf-8", errors="replace"))
-        except SyntaxError:
-            continue
-        for node in tree.body:
-            if not isinstance(node, ast.ClassDef):
-                continue
-            props: dict[str, str] = {}
-            for sub in ast.walk(node):
-                if isinstance(sub, ast.Dict):
-                    for k, v in zip(sub.keys, sub.values, strict=True):
-                        if (
-                            isinstance(k, ast.Constant)
-                            and k.value in ("scene_xml", "floor_style", "wall_style")
-                            and isinstance(v, ast.Constant)
-                            and isinstance(v.value, str)
-                        ):
-                            props.setdefault(k.value, v.value)
-            raw[node.name] = ([b.id for b in node.bases if isinstance(b, ast.Name)], props)
+    for node in _module_classes(problems_dir):
+        props: dict[str, str] = {}
+        for sub in ast.walk(node):
+            if isinstance(sub, ast.Dict):
+                for k, v in zip(sub.keys, sub.values, strict=True):
+                    if (
+                        isinstance(k, ast.Constant)
+                        and k.value in ("scene_xml", "floor_style", "wall_style")
+                        and isinstance(v, ast.Constant)
+                        and isinstance(v.value, str)
+                    ):
+                        props.setdefault(k.value, v.value)
+        raw[node.name] = ([b.id for b in node.bases if isinstance(b, ast.Name)], props)
 
     def resolved(name: str, depth: int = 0) -> dict[str, str]:
         bases, props = raw.get(name, ([], {}))
