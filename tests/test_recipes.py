@@ -231,6 +231,34 @@ def test_every_public_callback_option_is_in_the_recipe():
         assert not missing, f"{name}: {missing} have no field in {config.__name__}"
 
 
+def test_forwarded_config_fields_are_callback_arguments(tmp_path):
+    # build_callbacks passes these groups' fields to the callbacks by name: each must be an argument there
+    import inspect
+
+    from lightning_vrob import callbacks as cb
+    from lightning_vrob.recipe import FastATConfig, ProbeConfig, RolloutConfig, TrainConfig, ViewSwapConfig
+    from lightning_vrob.recipe.build import build_callbacks, callback_kwargs
+
+    probe = ProbeConfig()
+    alarm = [f.name for f in dataclasses.fields(probe) if f.name.startswith("alarm")]
+    for callback, kwargs in (
+        (cb.FastATCallback, callback_kwargs(FastATConfig(), "enabled", "prob")),
+        (cb.ViewSwapCallback, callback_kwargs(ViewSwapConfig(), "enabled", "exclusive_with_at")),
+        (cb.ViewRelianceProbe, callback_kwargs(probe, "enabled", *alarm)),
+    ):
+        params = inspect.signature(callback.__init__).parameters
+        assert kwargs and not [k for k in kwargs if k not in params], (callback.__name__, sorted(kwargs))
+    swap = ViewSwapConfig(enabled=True, prob=0.3, mode="dropout", views="wrist", sample_prob=0.5, seed=7)
+    probe = ProbeConfig(draws=2, per_draw=16, eps=1 / 255, batch_size=8, seed=None, at_start=False)
+    off = RolloutConfig(enabled=False)
+    s, p = build_callbacks(FastATConfig(), swap, probe, off, TrainConfig(seed=5), tmp_path)[:2]
+    assert (s.prob, s.mode, s.views, s.sample_prob, s.seed, s.schedule.seed) == (0.3, "dropout", "wrist", 0.5, 7, 5)
+    assert (p._draws, p._per_draw, p._eps, p._batch_size, p._seed) == (2, 16, 1 / 255, 8, 5)
+    at = FastATConfig(enabled=True, eps=2 / 255, steps=3, norm="linf", guard_every_n_steps=4, seed=9)
+    (a,) = build_callbacks(at, ViewSwapConfig(), ProbeConfig(enabled=False), off, TrainConfig(seed=5), tmp_path)[:1]
+    assert (a.steps, a.eps_at(10**6)["third"], a.guard_every_n_steps, a.seed, a.schedule.seed) == (3, 2 / 255, 4, 9, 5)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("preset", ["cpu_policy.yaml", "cpu_demo.yaml"])
 def test_cpu_presets_train_a_few_steps(capsys, tmp_path, preset):

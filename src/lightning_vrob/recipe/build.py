@@ -263,6 +263,21 @@ def build_datamodule(paths: list[Path], data: DataConfig, model: ModelConfig, se
 
 
 # ------------------------------------------------------------------------------------------------ callbacks
+def callback_kwargs(group: Any, *leave_out: str) -> dict[str, Any]:
+    """The fields of a config group, less ``leave_out``, as keyword arguments of its callback.
+
+    The groups :class:`FastATConfig`, :class:`ViewSwapConfig` and :class:`ProbeConfig` name their fields after the
+    arguments of :class:`~lightning_vrob.callbacks.FastATCallback`, :class:`~lightning_vrob.callbacks.ViewSwapCallback`
+    and :class:`~lightning_vrob.callbacks.ViewRelianceProbe`, so a new callback option is one new field (a test checks
+    the names).
+
+    Example:
+        >>> sorted(callback_kwargs(ViewSwapConfig(), "enabled", "exclusive_with_at"))
+        ['mode', 'prob', 'sample_prob', 'seed', 'views']
+    """
+    return {f.name: getattr(group, f.name) for f in dataclasses.fields(group) if f.name not in leave_out}
+
+
 def build_callbacks(
     at: FastATConfig,
     swap: ViewSwapConfig,
@@ -277,20 +292,7 @@ def build_callbacks(
     from lightning_vrob.callbacks.view_swap import at_plus_swap
 
     cbs: list[Callback] = []
-    at_kwargs = dict(
-        eps=at.eps,
-        alpha=at.alpha,
-        norm=at.norm,
-        views=at.views,
-        ramp_steps=at.ramp_steps,
-        steps=at.steps,
-        seed=at.seed,
-        model_mode=at.model_mode,
-        log_clean_loss=at.log_clean_loss,
-        guard_every_n_steps=at.guard_every_n_steps,
-        guard_steps=at.guard_steps,
-        guard_ratio=at.guard_ratio,
-    )
+    at_kwargs = callback_kwargs(at, "enabled", "prob")
     if at.enabled and swap.enabled:
         # one owner of the AT/Swap composition rule (shared schedule seed, disjoint windows when exclusive)
         try:
@@ -309,34 +311,13 @@ def build_callbacks(
             raise _fail("swap.prob", str(err)) from None
         cbs += [swap_cb, at_cb]  # swap edits the batch before the attack
     elif swap.enabled:
-        cbs.append(
-            ViewSwapCallback(
-                prob=swap.prob,
-                mode=swap.mode,
-                views=swap.views,
-                sample_prob=swap.sample_prob,
-                seed=swap.seed,
-                schedule_seed=train.seed,
-            )
-        )
+        cbs.append(ViewSwapCallback(schedule_seed=train.seed, **callback_kwargs(swap, "enabled", "exclusive_with_at")))
     elif at.enabled:
         cbs.append(FastATCallback(prob=at.prob, schedule_seed=train.seed, **at_kwargs))
     if probe.enabled:
-        cbs.append(
-            ViewRelianceProbe(
-                draws=probe.draws,
-                per_draw=probe.per_draw,
-                eps=probe.eps,
-                alpha=probe.alpha,
-                norm=probe.norm,
-                batch_size=probe.batch_size,
-                seed=train.seed if probe.seed is None else probe.seed,
-                model_mode=probe.model_mode,
-                float32=probe.float32,
-                at_start=probe.at_start,
-                progress_bar=probe.progress_bar,
-            )
-        )
+        alarm_fields = [f.name for f in dataclasses.fields(probe) if f.name.startswith("alarm")]
+        probe_kwargs = callback_kwargs(probe, "enabled", "seed", *alarm_fields)
+        cbs.append(ViewRelianceProbe(seed=train.seed if probe.seed is None else probe.seed, **probe_kwargs))
         if probe.alarm:
             from lightning_vrob.callbacks import CollapseAlarm
 
