@@ -335,25 +335,38 @@ def batch_to_device(batch: Mapping[str, Any], device: torch.device, float32: boo
 class NamedCallback(Callback):
     """Base of the callbacks that several instances of may share a Trainer, told apart by an optional ``name``.
 
-    Subclasses set :attr:`metrics_root` (e.g. ``"train/at"``), call :func:`validate_name` on their ``name``
-    argument into ``self._name``, build their :attr:`state_key` with :meth:`_named_state_key` and list older keys
-    of their checkpoints in :meth:`_legacy_state_keys`.
+    Subclasses set :attr:`metrics_root` (e.g. ``"train/at"``), pass their ``name`` argument to this constructor
+    (checked by :func:`validate_name`), return the arguments that tell their instances apart from
+    :meth:`_state_key_arguments` (the :attr:`state_key` is built from them) and list older keys of their checkpoints
+    in :meth:`_legacy_state_keys`.
+
+    Raises:
+        ValueError: ``name`` is not None or a non-empty string without leading/trailing ``/``.
     """
 
     metrics_root: ClassVar[str] = ""
     """The prefix of an unnamed instance's metrics."""
-    _name: str | None = None
+
+    def __init__(self, name: str | None = None) -> None:
+        super().__init__()
+        self._name = validate_name(name)
 
     @property
     def metrics_prefix(self) -> str:
         """``<metrics_root>`` or ``<metrics_root>/<name>``: this instance logs its metrics as ``<metrics_prefix>/...``."""
         return self.metrics_root if self._name is None else f"{self.metrics_root}/{self._name}"
 
-    def _named_state_key(self, **identity: Any) -> str:
-        """A ``state_key`` from the arguments that tell instances apart, then ``name`` when one was given (so an
-        unnamed instance keeps the key of checkpoints from before callbacks had names)."""
+    @property
+    @override
+    def state_key(self) -> str:
+        """The class name with :meth:`_state_key_arguments`, then ``name`` when one was given (so an unnamed
+        instance keeps the key of checkpoints from before callbacks had names)."""
         named = {} if self._name is None else {"name": self._name}
-        return self._generate_state_key(**identity, **named)
+        return self._generate_state_key(**self._state_key_arguments(), **named)
+
+    def _state_key_arguments(self) -> dict[str, Any]:
+        """The constructor's arguments that tell two instances apart, in a fixed order (part of checkpoints' keys)."""
+        return {}
 
     def _legacy_state_keys(self) -> tuple[str, ...]:
         """Keys that older checkpoints saved this callback's state under (besides the class name)."""

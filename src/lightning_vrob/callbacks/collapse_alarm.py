@@ -24,7 +24,7 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_warn
 from typing_extensions import override
 
-from lightning_vrob.callbacks._common import NamedCallback, validate_name, warn_if_metrics_collide
+from lightning_vrob.callbacks._common import NamedCallback, warn_if_metrics_collide
 from lightning_vrob.callbacks._schedule import StepSchedule, validate_int
 from lightning_vrob.callbacks.fast_at import FastATCallback
 from lightning_vrob.callbacks.view_swap import ViewSwapCallback
@@ -107,8 +107,7 @@ class CollapseAlarm(NamedCallback):
         max_swap_prob: float = 0.5,
         name: str | None = None,
     ) -> None:
-        super().__init__()
-        self._name = validate_name(name)
+        super().__init__(name)
         if isinstance(monitors, str) or not monitors or not all(isinstance(m, str) and m for m in monitors):
             raise ValueError(f"monitors: expected a non-empty sequence of metric names, got {monitors!r}")
         for name, v in (
@@ -144,10 +143,9 @@ class CollapseAlarm(NamedCallback):
         self.history: list[dict[str, Any]] = []
         """One entry per counted validation: ``step``, ``direction`` (None if healthy), ``count``."""
 
-    @property
     @override
-    def state_key(self) -> str:
-        return self._named_state_key(
+    def _state_key_arguments(self) -> dict[str, Any]:
+        return dict(
             monitors=self._monitors,
             low=self._low,
             high=self._high,

@@ -60,7 +60,6 @@ from lightning_vrob.callbacks._common import (
     resolve_view_choice,
     seeded_generator,
     should_log,
-    validate_name,
     views_of,
     warn_if_metrics_collide,
 )
@@ -196,8 +195,7 @@ class FastATCallback(ScheduledCallback):
         guard_ratio: float = 0.5,
         name: str | None = None,
     ) -> None:
-        super().__init__()
-        self._name = validate_name(name)
+        super().__init__(name)
         if norm not in NORMS:
             raise ValueError(f"norm: expected one of {list(NORMS)}, got {norm!r}")
         self.target_views = resolve_view_choice(views)
@@ -244,10 +242,9 @@ class FastATCallback(ScheduledCallback):
         self._checked_shapes: set[tuple[str, tuple[int, ...]]] = set()  # (view, (C, H, W)) with a checked l2 budget
         self.last_guard: dict[str, float] | None = None  # the latest guard measurements (for inspection)
 
-    @property
     @override
-    def state_key(self) -> str:
-        return self._named_state_key(
+    def _state_key_arguments(self) -> dict[str, Any]:
+        return dict(
             views=self.views,
             norm=self.norm,
             eps=self._eps,

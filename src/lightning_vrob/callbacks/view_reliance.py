@@ -49,7 +49,6 @@ from lightning_vrob.callbacks._common import (
     fork_rng_for,
     module_mode,
     slice_batch,
-    validate_name,
     warn_if_metrics_collide,
 )
 from lightning_vrob.callbacks._schedule import mix_seed, validate_int
@@ -226,8 +225,7 @@ class ViewRelianceProbe(NamedCallback):
         progress_bar: bool | None = None,
         name: str | None = None,
     ) -> None:
-        super().__init__()
-        self._name = validate_name(name)
+        super().__init__(name)
         self._draws = validate_int("draws", draws, minimum=1)
         self._per_draw = validate_int("per_draw", per_draw, minimum=1)
         self._batch_size = validate_int("batch_size", batch_size, minimum=1)
@@ -276,10 +274,9 @@ class ViewRelianceProbe(NamedCallback):
         """This rank's per-sample values of the last run: ``dloss_third``, ``dloss_wrist``, ``blackout_third``,
         ``blackout_wrist``, ``clean`` (CPU float64, in probe-set order of the local shard)."""
 
-    @property
     @override
-    def state_key(self) -> str:
-        return self._named_state_key(
+    def _state_key_arguments(self) -> dict[str, Any]:
+        return dict(
             draws=self._draws,
             per_draw=self._per_draw,
             eps=self._eps,

@@ -35,7 +35,6 @@ from lightning_vrob.callbacks._common import (
     ScheduledCallback,
     resolve_view_choice,
     should_log,
-    validate_name,
     views_of,
     warn_if_metrics_collide,
 )
@@ -106,8 +105,7 @@ class ViewSwapCallback(ScheduledCallback):
         schedule_offset: float = 0.0,
         name: str | None = None,
     ) -> None:
-        super().__init__()
-        self._name = validate_name(name)
+        super().__init__(name)
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {list(MODES)}, got {mode!r}")
         self.target_views = resolve_view_choice(views)
@@ -117,10 +115,9 @@ class ViewSwapCallback(ScheduledCallback):
         self._set_schedule(prob, schedule_offset, schedule_seed, seed)
         self._warned_single = False
 
-    @property
     @override
-    def state_key(self) -> str:
-        return self._named_state_key(
+    def _state_key_arguments(self) -> dict[str, Any]:
+        return dict(
             mode=self.mode,
             views=self.views,
             prob=self._init_schedule.prob,
