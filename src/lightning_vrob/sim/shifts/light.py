@@ -33,9 +33,6 @@ class LightShift(Shift):
 
     name = "light"
 
-    def __init__(self, severity: int | None = None, seed: int = 0) -> None:
-        super().__init__(severity, seed)
-
     def _apply(self, env: Any, rng: np.random.Generator) -> None:
         inner = unwrap(env)
         sim = inner.sim
