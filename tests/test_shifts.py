@@ -86,6 +86,15 @@ def test_registry_covers_every_shift_axis():
     assert S.registered_shifts()["camera"] is S.CameraShift
 
 
+def test_sim_package_takes_condition_and_suite_names_from_conditions():
+    import lightning_vrob.sim as sim
+    from lightning_vrob.conditions import ALL_LIBERO_SUITES, SHIFT_AXES
+    from lightning_vrob.sim import envs, rollout
+
+    assert sim.SHIFT_CONDITIONS is SHIFT_AXES and rollout.SHIFT_CONDITIONS is SHIFT_AXES
+    assert sim.LIBERO_SUITES is ALL_LIBERO_SUITES and envs.LIBERO_SUITES is ALL_LIBERO_SUITES
+
+
 def test_make_shift_rejects_unknown_condition():
     with pytest.raises(ValueError, match=r"`condition` must be one of \['camera', 'robot', .*'layout'\], got 'fog'"):
         S.make_shift("fog")

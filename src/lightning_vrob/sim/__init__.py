@@ -9,15 +9,18 @@ built, and ``MUJOCO_GL`` is set to a headless backend (``egl``, else ``osmesa``)
 - :class:`WaypointExpert` / :func:`run_expert`: privileged-state pick-and-place demonstrations.
 - :func:`run_episodes` / :class:`EpisodeSpec` / :class:`EpisodeResult`: closed-loop evaluation in subprocess
   workers with batched policy calls, JSONL results, resume, crash recovery and videos.
-- ``lightning_vrob.sim.shifts``: the seven env-shift axes, one module each, registered per axis (``make_shift``).
+- ``lightning_vrob.sim.shifts``: the seven env-shift axes, one module each, registered per axis (``make_shift``);
+  their names (``SHIFT_CONDITIONS``) and the suites (``LIBERO_SUITES``) come from :mod:`lightning_vrob.conditions`.
 - ``lightning_vrob.sim.tasks`` (task table), ``sim.liberoplus`` (LIBERO-Plus task lister and asset auditor),
   ``sim.bddl`` (the BDDL ``:language`` reader, stdlib only), ``sim._mujoco`` (rotation / model helpers and the
   one model-edit undo snapshot).
 """
 
+# condition and suite names have one owner, lightning_vrob.conditions; these are their old public names here
+from lightning_vrob.conditions import ALL_LIBERO_SUITES as LIBERO_SUITES
+from lightning_vrob.conditions import SHIFT_AXES as SHIFT_CONDITIONS
 from lightning_vrob.sim.envs import (
     DEFAULT_CAMERAS,
-    LIBERO_SUITES,
     NUM_WAIT_STEPS,
     SUITE_MAX_STEPS,
     WAIT_ACTION,
@@ -38,7 +41,6 @@ from lightning_vrob.sim.expert import (
     run_expert,
 )
 from lightning_vrob.sim.rollout import (
-    SHIFT_CONDITIONS,
     ChunkedEpisodeEnv,
     EpisodeResult,
     EpisodeSpec,
