@@ -27,6 +27,7 @@ from _toy import (  # noqa: E402
     toy_loader,
     trainer_kwargs,
 )
+from lightning_vrob.attacks import get_attack, pgd, register_attack, registered_attacks  # noqa: E402
 from lightning_vrob.batch import replace_views  # noqa: E402
 from lightning_vrob.callbacks._schedule import StepSchedule  # noqa: E402
 from lightning_vrob.callbacks.fast_at import FastATCallback  # noqa: E402
@@ -239,6 +240,40 @@ def test_linf_large_step_is_eps_sign_grad_in_training() -> None:
     g = torch.autograd.grad(fresh.action_loss(replace_views(batch, v)), v["third"])[0]
     agree = float(((d.sign() == g.sign()).float() * inner).sum() / inner.sum())
     assert agree > 0.95
+
+
+def _zero_start_pgd(loss_fn: Any, views: Any, eps: Any, steps: int, **kwargs: Any) -> dict[str, torch.Tensor]:
+    """An attack registered by a test: PGD from ``delta = 0`` instead of a random start (counts its calls)."""
+    _zero_start_pgd.calls += 1  # type: ignore[attr-defined]
+    return pgd(loss_fn, views, eps, steps, random_init=False, **kwargs)
+
+
+_zero_start_pgd.calls = 0  # type: ignore[attr-defined]
+
+
+def test_attack_is_chosen_by_its_registered_name() -> None:
+    """A new attack is one function plus one ``register_attack`` line; the callback picks it by name."""
+    register_attack("test_zero_start")(_zero_start_pgd)
+    register_attack("test_zero_start")(_zero_start_pgd)  # the same function again: a no-op
+    assert registered_attacks()["pgd"] is pgd and get_attack("test_zero_start") is _zero_start_pgd
+    rec, rec_default = Recorder(), Recorder()
+    cb = FastATCallback(eps=EPS, alpha=EPS / 4, ramp_steps=0, attack="test_zero_start")
+    fit([cb, rec], max_steps=2)
+    assert _zero_start_pgd.calls == 2  # type: ignore[attr-defined]
+    fit([FastATCallback(eps=EPS, alpha=EPS / 4, ramp_steps=0), rec_default], max_steps=2)
+    clean = clean_views()[0]["third"]
+    # from 0, one step of alpha = eps/4; the default's random start reaches (nearly) the whole eps-ball
+    assert 0 < float((rec.views[0]["third"] - clean).abs().max()) <= EPS / 4 + 1e-6
+    assert float((rec_default.views[0]["third"] - clean).abs().max()) > EPS / 2
+    assert "'attack': 'test_zero_start'" in cb.state_key and "attack" not in FastATCallback().state_key
+    with pytest.raises(ValueError, match=r"attack: expected one of \['pgd', .*'test_zero_start'.*got 'mifgsm'"):
+        FastATCallback(attack="mifgsm")
+    with pytest.raises(ValueError, match="register_attack: 'pgd' is already registered by pgd"):
+        register_attack("pgd")(_zero_start_pgd)
+    with pytest.raises(ValueError, match="register_attack: expected a non-empty name, got ''"):
+        register_attack("")
+    with pytest.raises(TypeError, match="register_attack: expected a function, got 3"):
+        register_attack("three")(3)  # type: ignore[arg-type]
 
 
 def test_eps_ramp_and_prob() -> None:

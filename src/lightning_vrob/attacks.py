@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from typing import Literal
+from typing import Literal, Protocol, TypeVar
 
 import torch
 from torch import Tensor
@@ -49,6 +49,80 @@ VIEW_SETS: dict[str, tuple[str, ...]] = {"both": VIEW_NAMES, "third": ("third",)
 """Names accepted for ``target_views`` / the callback's ``views`` argument and the views they select."""
 
 _TINY = 1e-12
+
+
+class Attack(Protocol):
+    """What :class:`~lightning_vrob.callbacks.fast_at.FastATCallback` calls to perturb a batch's views: the
+    signature of :func:`pgd` (without ``random_init``), following the rules of this module's docstring."""
+
+    def __call__(
+        self,
+        loss_fn: LossFn,
+        views: Mapping[str, Tensor],
+        eps: float | Mapping[str, float],
+        steps: int,
+        *,
+        alpha: float | Mapping[str, float] | None = None,
+        norm: Norm = "linf",
+        target_views: str | Sequence[str] = VIEW_NAMES,
+        generator: torch.Generator | None = None,
+        loss_scale: float = 1.0,
+    ) -> dict[str, Tensor]: ...
+
+
+_A = TypeVar("_A", bound=Callable[..., dict[str, Tensor]])
+_ATTACKS: dict[str, Attack] = {}
+
+
+def register_attack(name: str) -> Callable[[_A], _A]:
+    """Decorator: make ``FastATCallback(attack=name)`` (and :func:`get_attack`) use the decorated function.
+
+    The function takes the arguments of :class:`Attack`. Registering the same function again is a no-op.
+
+    Raises:
+        ValueError: ``name`` is not a non-empty string, or another function has it already.
+        TypeError: the decorated object is not callable.
+
+    Example::
+
+        @register_attack("pgd_zero_start")
+        def pgd_zero_start(loss_fn, views, eps, steps, **kwargs):
+            return pgd(loss_fn, views, eps, steps, random_init=False, **kwargs)
+
+        FastATCallback(attack="pgd_zero_start", steps=3)
+
+    >>> get_attack("pgd") is pgd
+    True
+    """
+    if not isinstance(name, str) or not name.strip():
+        raise ValueError(f"register_attack: expected a non-empty name, got {name!r}")
+
+    def decorate(fn: _A) -> _A:
+        if not callable(fn):
+            raise TypeError(f"register_attack: expected a function, got {fn!r}")
+        known = _ATTACKS.get(name)
+        if known is not None and known is not fn:
+            raise ValueError(f"register_attack: {name!r} is already registered by {getattr(known, '__name__', known)}")
+        _ATTACKS[name] = fn
+        return fn
+
+    return decorate
+
+
+def registered_attacks() -> dict[str, Attack]:
+    """Attack name -> function, in registration order (a copy); ``"pgd"`` (:func:`pgd`) is built in."""
+    return dict(_ATTACKS)
+
+
+def get_attack(name: str) -> Attack:
+    """The attack registered as ``name``.
+
+    Raises:
+        ValueError: no attack has that name (the message lists the registered ones).
+    """
+    if not isinstance(name, str) or name not in _ATTACKS:
+        raise ValueError(f"attack: expected one of {list(_ATTACKS)} (see register_attack), got {name!r}")
+    return _ATTACKS[name]
 
 
 def resolve_target_views(target_views: str | Sequence[str], available: Sequence[str] = VIEW_NAMES) -> tuple[str, ...]:
@@ -192,6 +266,7 @@ def _check_loss(loss: object) -> Tensor:
     return loss.reshape(())
 
 
+@register_attack("pgd")
 def pgd(
     loss_fn: LossFn,
     views: Mapping[str, Tensor],

@@ -48,7 +48,7 @@ from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor
 from typing_extensions import override
 
-from lightning_vrob.attacks import NORMS, perturbation_norms, pgd, resolve_eps
+from lightning_vrob.attacks import NORMS, get_attack, perturbation_norms, pgd, resolve_eps
 from lightning_vrob.batch import replace_views
 from lightning_vrob.callbacks._common import (
     ScheduledCallback,
@@ -130,6 +130,10 @@ class FastATCallback(ScheduledCallback):
             loss (catastrophic overfitting: the single step no longer finds the adversarial direction).
         name: tells several instances in one Trainer apart: their metrics are logged as ``train/at/<name>/...``
             (None: ``train/at/...``) and their state is saved under their own key.
+        attack: the name of the attack that makes the perturbation (:func:`lightning_vrob.attacks.register_attack`);
+            ``"pgd"`` (:func:`~lightning_vrob.attacks.pgd` from a random start: FGSM-RS for ``steps=1``) is built in.
+            It is called as ``attack(loss_fn, views, eps, steps, alpha=..., norm=..., target_views=...,
+            generator=..., loss_scale=...)`` (:class:`~lightning_vrob.attacks.Attack`); the guard always uses PGD.
 
     Raises:
         ValueError: an argument is invalid (the message names the argument and the value); at the first batch of
@@ -194,8 +198,11 @@ class FastATCallback(ScheduledCallback):
         guard_steps: int = 10,
         guard_ratio: float = 0.5,
         name: str | None = None,
+        attack: str = "pgd",
     ) -> None:
         super().__init__(name)
+        self._attack = get_attack(attack)  # raises naming ``attack`` and the registered names
+        self.attack = attack
         if norm not in NORMS:
             raise ValueError(f"norm: expected one of {list(NORMS)}, got {norm!r}")
         self.target_views = resolve_view_choice(views)
@@ -252,6 +259,8 @@ class FastATCallback(ScheduledCallback):
             prob=self._init_schedule.prob,
             schedule_offset=self._init_schedule.offset,
             seed=self._init_seed,
+            # the attack joins the key only when it is not the default, so older checkpoints keep theirs
+            **({} if self.attack == "pgd" else {"attack": self.attack}),
         )
 
     # ------------------------------------------------------------------------------------------- public
@@ -343,7 +352,7 @@ class FastATCallback(ScheduledCallback):
             module_mode(pl_module, "current" if self.model_mode == "train" else "eval"),
             trainer.precision_plugin.forward_context(),
         ):
-            adv = pgd(
+            adv = self._attack(
                 loss_fn,
                 views,
                 eps_now,
@@ -352,7 +361,6 @@ class FastATCallback(ScheduledCallback):
                 norm=self.norm,
                 target_views=self.target_views,
                 generator=gen,
-                random_init=True,
                 loss_scale=scale,
             )
             with torch.no_grad():
@@ -456,7 +464,9 @@ class FastATCallback(ScheduledCallback):
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(eps={self._eps}, steps={self.steps}, norm={self.norm!r}, views={self.views!r}, "
-            f"prob={self.prob}, ramp_steps={self.ramp_steps})"
+            f"prob={self.prob}, ramp_steps={self.ramp_steps}"
+            + ("" if self.attack == "pgd" else f", attack={self.attack!r}")
+            + ")"
         )
 
 

@@ -184,6 +184,8 @@ class FastATConfig:
         guard_steps: PGD steps of the guard.
         guard_ratio: warn when FGSM's gain is below this fraction of PGD's.
         seed: seed of the attack's random starts.
+        attack: registered attack that makes the perturbation (``pgd``: from a random start, FGSM-RS for 1 step;
+            others: ``lightning_vrob.attacks.register_attack``, in a module imported before the run).
     """
 
     enabled: bool = False
@@ -200,6 +202,7 @@ class FastATConfig:
     guard_steps: int = 10
     guard_ratio: float = 0.5
     seed: int = 0
+    attack: str = "pgd"
 
 
 @dataclass
