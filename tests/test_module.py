@@ -87,6 +87,40 @@ def test_training_step_validates_batch(tmp_path):
         trainer.fit(m, _loader(b, 1))
 
 
+class _MeanColourBackbone(torch.nn.Module):
+    """A backbone registered by a test: each query token is a linear map of the two views' mean colours."""
+
+    def __init__(self, hidden_size: int = 128, num_queries: int = 8, image_size: int = 128) -> None:
+        super().__init__()
+        self.hidden_size, self.num_queries = hidden_size, num_queries
+        self.proj = torch.nn.Linear(6, hidden_size * num_queries)
+
+    def forward(self, views, instruction):
+        colours = torch.cat([views["third"].mean(dim=(2, 3)), views["wrist"].mean(dim=(2, 3))], dim=1)
+        return self.proj(colours).view(-1, self.num_queries, self.hidden_size)
+
+
+def test_backbone_is_chosen_by_its_registered_name():
+    """A new backbone is one class plus one ``register_backbone`` line; the module builds it by name."""
+    from lightning_vrob.backbones import register_backbone, registered_backbones
+
+    register_backbone("test_mean_colour")(_MeanColourBackbone)
+    register_backbone("test_mean_colour")(_MeanColourBackbone)  # the same class again: a no-op
+    assert {"cnn", "mobilenet", "test_mean_colour"} <= set(registered_backbones())
+    m = _cnn(backbone="test_mean_colour", lora=False)
+    assert isinstance(m.backbone, _MeanColourBackbone) and m.backbone.hidden_size == 32
+    b = make_batch()
+    b["views"]["wrist"].requires_grad_(True)
+    m.action_loss(b).backward()
+    assert float(b["views"]["wrist"].grad.abs().sum()) > 0
+    with pytest.raises(ValueError, match="register_backbone: 'cnn' is already registered by SmallCNNBackbone"):
+        register_backbone("cnn")(_MeanColourBackbone)
+    with pytest.raises(ValueError, match="register_backbone: expected a non-empty name, got ' '"):
+        register_backbone(" ")
+    with pytest.raises(TypeError, match="register_backbone: expected a class or function, got 'x'"):
+        register_backbone("test_str")("x")  # type: ignore[arg-type]
+
+
 def test_constructor_validation():
     with pytest.raises(ValueError, match="head: expected 'oft' or 'flow', got 'mlp'"):
         MultiViewVLAModule(backbone="cnn", head="mlp")

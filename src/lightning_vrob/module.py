@@ -85,20 +85,18 @@ def build_backbone(
     Args:
         name: ``"tiny-qwen3.5"`` (random tiny Qwen3.5 built offline with the real tokenizer), ``"cnn"``
             (:class:`~lightning_vrob.backbones.cnn.SmallCNNBackbone`), ``"mobilenet"`` (ImageNet-pretrained
-            MobileNetV2 pair, :class:`~lightning_vrob.backbones.mobilenet.MobileNetBackbone`), or a local path / hub id of a
-            Qwen3.5, Qwen3-VL or PaliGemma checkpoint.
+            MobileNetV2 pair, :class:`~lightning_vrob.backbones.mobilenet.MobileNetBackbone`), another name given
+            to :func:`~lightning_vrob.backbones.register_backbone`, or a local path / hub id of a Qwen3.5, Qwen3-VL
+            or PaliGemma checkpoint.
 
     Returns:
         The backbone and the names of the modules LoRA wrapped (empty without LoRA).
     """
-    if name == SMALL_CNN:
-        from lightning_vrob.backbones.cnn import SmallCNNBackbone
+    from lightning_vrob.backbones import registered_backbones
 
-        return SmallCNNBackbone(hidden_size=hidden_size or 128, num_queries=num_queries, image_size=image_size), []
-    if name == MOBILENET:
-        from lightning_vrob.backbones.mobilenet import MobileNetBackbone
-
-        return MobileNetBackbone(hidden_size=hidden_size or 128, num_queries=num_queries, image_size=image_size), []
+    factory = registered_backbones().get(name)
+    if factory is not None:  # "cnn", "mobilenet" and backbones registered with register_backbone (no LoRA)
+        return factory(hidden_size=hidden_size or 128, num_queries=num_queries, image_size=image_size), []
     if name == TINY_QWEN:
         from lightning_vrob.backbones.tiny import build_tiny_backbone
 

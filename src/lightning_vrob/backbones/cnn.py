@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lightning_vrob.backbones.registry import register_backbone
 from lightning_vrob.batch import VIEW_NAMES
 
 _WORD = re.compile(r"[a-z0-9]+")
@@ -43,6 +44,7 @@ def _conv_encoder(width: int) -> nn.Sequential:
     )
 
 
+@register_backbone("cnn")
 class SmallCNNBackbone(nn.Module):
     """Two per-view CNN encoders fused with learnable action queries by a small transformer.
 

@@ -45,6 +45,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from lightning_vrob.backbones.cnn import SmallCNNBackbone, check_fusion_sizes, init_query_fusion
+from lightning_vrob.backbones.registry import register_backbone
 from lightning_vrob.batch import VIEW_NAMES
 
 MOBILENET_V2_FILE = "mobilenet_v2-b0353104.pth"
@@ -393,6 +394,7 @@ class _ViewEncoder(nn.Module):
         return self.proj(self.features(x))
 
 
+@register_backbone("mobilenet")
 class MobileNetBackbone(nn.Module):
     """Pretrained MobileNetV2 per-view encoders fused with learnable action queries by a small transformer.
 
