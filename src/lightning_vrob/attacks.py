@@ -34,11 +34,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from typing import Literal, Protocol, TypeVar
+from typing import Literal
 
 import torch
 from torch import Tensor
 
+from lightning_vrob._registry import NameRegistry
 from lightning_vrob.conditions import VIEW_NAMES
 
 Norm = Literal["linf", "l2"]
@@ -51,33 +52,18 @@ VIEW_SETS: dict[str, tuple[str, ...]] = {"both": VIEW_NAMES, "third": ("third",)
 _TINY = 1e-12
 
 
-class Attack(Protocol):
-    """What :class:`~lightning_vrob.callbacks.fast_at.FastATCallback` calls to perturb a batch's views: the
-    signature of :func:`pgd` (without ``random_init``), following the rules of this module's docstring."""
+Attack = Callable[..., dict[str, Tensor]]
+"""What :class:`~lightning_vrob.callbacks.fast_at.FastATCallback` calls to perturb a batch's views, with the signature
+of :func:`pgd` less ``random_init``: ``attack(loss_fn, views, eps, steps, *, alpha, norm, target_views, generator,
+loss_scale) -> views``, following the rules of this module's docstring."""
 
-    def __call__(
-        self,
-        loss_fn: LossFn,
-        views: Mapping[str, Tensor],
-        eps: float | Mapping[str, float],
-        steps: int,
-        *,
-        alpha: float | Mapping[str, float] | None = None,
-        norm: Norm = "linf",
-        target_views: str | Sequence[str] = VIEW_NAMES,
-        generator: torch.Generator | None = None,
-        loss_scale: float = 1.0,
-    ) -> dict[str, Tensor]: ...
+_ATTACKS: NameRegistry[Attack] = NameRegistry("register_attack", "a function")
 
 
-_A = TypeVar("_A", bound=Callable[..., dict[str, Tensor]])
-_ATTACKS: dict[str, Attack] = {}
-
-
-def register_attack(name: str) -> Callable[[_A], _A]:
+def register_attack(name: str) -> Callable[[Attack], Attack]:
     """Decorator: make ``FastATCallback(attack=name)`` (and :func:`get_attack`) use the decorated function.
 
-    The function takes the arguments of :class:`Attack`. Registering the same function again is a no-op.
+    The function takes the arguments of :data:`Attack`. Registering the same function again is a no-op.
 
     Raises:
         ValueError: ``name`` is not a non-empty string, or another function has it already.
@@ -94,35 +80,21 @@ def register_attack(name: str) -> Callable[[_A], _A]:
     >>> get_attack("pgd") is pgd
     True
     """
-    if not isinstance(name, str) or not name.strip():
-        raise ValueError(f"register_attack: expected a non-empty name, got {name!r}")
-
-    def decorate(fn: _A) -> _A:
-        if not callable(fn):
-            raise TypeError(f"register_attack: expected a function, got {fn!r}")
-        known = _ATTACKS.get(name)
-        if known is not None and known is not fn:
-            raise ValueError(f"register_attack: {name!r} is already registered by {getattr(known, '__name__', known)}")
-        _ATTACKS[name] = fn
-        return fn
-
-    return decorate
+    return _ATTACKS.decorator(name)
 
 
 def registered_attacks() -> dict[str, Attack]:
     """Attack name -> function, in registration order (a copy); ``"pgd"`` (:func:`pgd`) is built in."""
-    return dict(_ATTACKS)
+    return _ATTACKS.copy()
 
 
 def get_attack(name: str) -> Attack:
     """The attack registered as ``name``.
 
     Raises:
-        ValueError: no attack has that name (the message lists the registered ones).
+        ValueError: no attack has that name (the message names ``attack`` and lists the registered ones).
     """
-    if not isinstance(name, str) or name not in _ATTACKS:
-        raise ValueError(f"attack: expected one of {list(_ATTACKS)} (see register_attack), got {name!r}")
-    return _ATTACKS[name]
+    return _ATTACKS.get(name, "attack")
 
 
 def resolve_target_views(target_views: str | Sequence[str], available: Sequence[str] = VIEW_NAMES) -> tuple[str, ...]:

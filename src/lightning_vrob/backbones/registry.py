@@ -10,13 +10,14 @@ ids) are built by :func:`lightning_vrob.module.build_backbone` itself, because L
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any
 
-_F = TypeVar("_F", bound=Callable[..., Any])
-_BACKBONES: dict[str, Callable[..., Any]] = {}
+from lightning_vrob._registry import NameRegistry
+
+_BACKBONES: NameRegistry[Callable[..., Any]] = NameRegistry("register_backbone", "a class or function")
 
 
-def register_backbone(name: str) -> Callable[[_F], _F]:
+def register_backbone(name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """Decorator: make ``MultiViewVLAModule(backbone=name)`` build its backbone with the decorated class or factory.
 
     Registering the same object again is a no-op.
@@ -33,26 +34,12 @@ def register_backbone(name: str) -> Callable[[_F], _F]:
 
         MultiViewVLAModule(backbone="my_vit", lora=False)
     """
-    if not isinstance(name, str) or not name.strip():
-        raise ValueError(f"register_backbone: expected a non-empty name, got {name!r}")
-
-    def decorate(factory: _F) -> _F:
-        if not callable(factory):
-            raise TypeError(f"register_backbone: expected a class or function, got {factory!r}")
-        known = _BACKBONES.get(name)
-        if known is not None and known is not factory:
-            raise ValueError(
-                f"register_backbone: {name!r} is already registered by {getattr(known, '__name__', known)}"
-            )
-        _BACKBONES[name] = factory
-        return factory
-
-    return decorate
+    return _BACKBONES.decorator(name)
 
 
 def registered_backbones() -> dict[str, Callable[..., Any]]:
     """Backbone name -> class or factory, in registration order (a copy); ``"cnn"`` and ``"mobilenet"`` built in."""
-    return dict(_BACKBONES)
+    return _BACKBONES.copy()
 
 
 __all__ = ["register_backbone", "registered_backbones"]
