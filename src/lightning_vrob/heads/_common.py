@@ -30,3 +30,31 @@ def check_queries(hidden: Tensor, chunk_len: int, hidden_size: int) -> None:
         raise ValueError(
             f"hidden: expected query hidden states (B, {chunk_len}, {hidden_size}), got {tuple(hidden.shape)}"
         )
+
+
+class ChunkHead(nn.Module):
+    """Base of the action heads: the sizes every head checks, and the optional proprio conditioning.
+
+    Subclasses call :meth:`_set_sizes` first in ``__init__``, create ``self.proprio_proj`` (a ``Linear`` from
+    ``proprio_dim``, or None when ``proprio_dim`` is 0) where their parameter order puts it, and add the
+    projection to their hidden states with :meth:`_add_proprio`.
+    """
+
+    proprio_proj: nn.Module | None
+
+    def _set_sizes(self, hidden_size: int, chunk_len: int, action_dim: int, proprio_dim: int) -> None:
+        """Check and keep the sizes (positive ints; ``proprio_dim >= 0``), naming the argument on error."""
+        self.hidden_size = check_positive("hidden_size", hidden_size)
+        self.chunk_len = check_positive("chunk_len", chunk_len)
+        self.action_dim = check_positive("action_dim", action_dim)
+        if proprio_dim < 0:
+            raise ValueError(f"proprio_dim: expected >= 0, got {proprio_dim!r}")
+        self.proprio_dim = proprio_dim
+
+    def _add_proprio(self, h: Tensor, proprio: Tensor | None) -> Tensor:
+        """``h`` (B, T, D) plus the projected proprio (B, P), broadcast over the T steps; ``h`` without proprio."""
+        if self.proprio_proj is None:
+            return h
+        if proprio is None:
+            raise ValueError(f"proprio: this head expects proprio of dim {self.proprio_dim}, got None")
+        return h + self.proprio_proj(proprio.to(h.dtype)).unsqueeze(1)

@@ -13,7 +13,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from lightning_vrob.heads._common import ResidualMLPBlock, check_positive, check_queries
+from lightning_vrob.heads._common import ChunkHead, ResidualMLPBlock, check_positive, check_queries
 
 
 def time_embedding(t: Tensor, dim: int, max_period: float = 100.0) -> Tensor:
@@ -25,7 +25,7 @@ def time_embedding(t: Tensor, dim: int, max_period: float = 100.0) -> Tensor:
     return nn.functional.pad(emb, (0, dim - emb.shape[-1]))
 
 
-class FlowMatchingHead(nn.Module):
+class FlowMatchingHead(ChunkHead):
     """Flow-matching head conditioned on the per-step action-query hidden states.
 
     Args:
@@ -60,15 +60,12 @@ class FlowMatchingHead(nn.Module):
         time_eps: float = 1e-3,
     ) -> None:
         super().__init__()
-        self.hidden_size = check_positive("hidden_size", hidden_size)
-        self.chunk_len = check_positive("chunk_len", chunk_len)
-        self.action_dim = check_positive("action_dim", action_dim)
+        self._set_sizes(hidden_size, chunk_len, action_dim, proprio_dim)
         self.num_inference_steps = check_positive("num_inference_steps", num_inference_steps)
         if beta_a <= 0 or beta_b <= 0:
             raise ValueError(f"beta_a/beta_b: expected > 0, got {beta_a!r}, {beta_b!r}")
         if not 0.0 <= time_eps < 1.0:
             raise ValueError(f"time_eps: expected in [0, 1), got {time_eps!r}")
-        self.proprio_dim = proprio_dim
         self.beta_a, self.beta_b, self.time_eps = beta_a, beta_b, time_eps
         self.cond = nn.Linear(hidden_size, mlp_dim)
         self.act_in = nn.Linear(action_dim, mlp_dim)
@@ -83,11 +80,7 @@ class FlowMatchingHead(nn.Module):
         check_queries(hidden, self.chunk_len, self.hidden_size)
         h = self.cond(hidden) + self.act_in(x_t.to(hidden.dtype))
         h = h + self.time_in(time_embedding(t, self._mlp_dim).to(h.dtype)).unsqueeze(1)
-        if self.proprio_proj is not None:
-            if proprio is None:
-                raise ValueError(f"proprio: this head expects proprio of dim {self.proprio_dim}, got None")
-            h = h + self.proprio_proj(proprio.to(h.dtype)).unsqueeze(1)
-        return self.out(self.blocks(h))
+        return self.out(self.blocks(self._add_proprio(h, proprio)))
 
     def sample_times(self, n: int, device: torch.device, generator: torch.Generator | None = None) -> Tensor:
         """Training times: Beta(beta_a, beta_b) mapped to [time_eps, 1]."""

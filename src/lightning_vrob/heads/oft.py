@@ -8,10 +8,10 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
-from lightning_vrob.heads._common import ResidualMLPBlock, check_positive, check_queries
+from lightning_vrob.heads._common import ChunkHead, ResidualMLPBlock, check_queries
 
 
-class OFTHead(nn.Module):
+class OFTHead(ChunkHead):
     """Parallel-decoding MLP head with an L1 objective.
 
     Args:
@@ -39,12 +39,7 @@ class OFTHead(nn.Module):
         num_blocks: int = 2,
     ) -> None:
         super().__init__()
-        self.hidden_size = check_positive("hidden_size", hidden_size)
-        self.chunk_len = check_positive("chunk_len", chunk_len)
-        self.action_dim = check_positive("action_dim", action_dim)
-        if proprio_dim < 0:
-            raise ValueError(f"proprio_dim: expected >= 0, got {proprio_dim!r}")
-        self.proprio_dim = proprio_dim
+        self._set_sizes(hidden_size, chunk_len, action_dim, proprio_dim)
         self.proprio_proj = nn.Linear(proprio_dim, hidden_size) if proprio_dim else None
         self.inp = nn.Linear(hidden_size, mlp_dim)
         self.blocks = nn.Sequential(*[ResidualMLPBlock(mlp_dim, mlp_dim) for _ in range(num_blocks)])
@@ -52,12 +47,7 @@ class OFTHead(nn.Module):
 
     def forward(self, hidden: Tensor, proprio: Tensor | None = None) -> Tensor:
         check_queries(hidden, self.chunk_len, self.hidden_size)
-        h = hidden
-        if self.proprio_proj is not None:
-            if proprio is None:
-                raise ValueError(f"proprio: this head expects proprio of dim {self.proprio_dim}, got None")
-            h = h + self.proprio_proj(proprio.to(h.dtype)).unsqueeze(1)
-        return self.out(self.blocks(self.inp(h)))
+        return self.out(self.blocks(self.inp(self._add_proprio(hidden, proprio))))
 
     def loss(self, hidden: Tensor, actions: Tensor, proprio: Tensor | None = None, reduction: str = "mean") -> Tensor:
         """L1 loss between the predicted and target (normalised) chunk; ``reduction="none"`` gives (B,)."""
