@@ -1,26 +1,38 @@
 """The closed-loop view-collapse study on the CPU testbed (issue 12): the paper's Tables 1/3/7 and Fig. 2 at CPU scale.
 
 Every run trains with the library's recipe (``recipes/configs/cpu_policy.yaml``: libero_spatial tasks 0-3, 12
-scripted demos per task, small CNN at 64 px) on the same demos, then its checkpoints are rolled out on the same
-held-out episodes (init states 30-39 of each task: never a demo's start) under every condition:
+scripted demos per task, small CNN at 64 px, 5000 steps) on the same demos, then its checkpoints are rolled out on
+the same held-out episodes (init states 30-39 of each task, never a demo's start; the same episode seeds for every
+run and condition, so every comparison is paired):
 
-  at >= 3 checkpoints   clean, blackout_third, blackout_wrist, gray_third, gray_wrist (+ the offline probe, also
-                        at step 0 before training, App. C)
-  at the last one       blur 6 / 8 / 16 of each view and the seven shift axes at the chosen severities
+  at 3 checkpoints (2000, 4000, 5000)  clean, blackout_third, blackout_wrist, gray_third, gray_wrist
+                                       (+ the offline probe, logged during training, also at step 0)
+  at the last one                      blur 6 / 8 of each view; the seven shift axes at the severities chosen
+                                       by the SFT sweep
+  severity sweep (SFT seed 0, last)    each axis at severities 1..5 on 20 episodes (init states 30-34); per
+                                       axis the severity whose SFT success is in [20 %, 80 %], nearest 50 %
 
-Runs (ordered so the most informative comparisons finish first; seeds 0, 1, 2 of the first three):
+Runs (seed 0 of the first three first: the most informative comparison finishes first):
 
   sft          SFT for N steps                       direct_at    Fast-AT l_inf 2/255 (both views) from scratch
   sft_swap     SFT K steps -> View Swap 25 % N-K     sft_at       SFT K -> Fast-AT 2/255
   sft_atswap   SFT K -> AT 75 % / Swap 25 %          at_third     Fast-AT 2/255 on the third view only
   at_wrist     Fast-AT 2/255 on the wrist view only  direct_at4   Fast-AT l_inf 4/255 (second budget)
 
+SFT->X runs start from the matching seed's SFT checkpoint at step K (weights; a fresh optimiser and schedule over
+N-K steps) and are reported in global steps (K + their own); their first checkpoint *is* the SFT checkpoint, so its
+episodes are copied from the SFT run, not rolled out again.
+
 Resumable across sessions: a finished training run is skipped (an interrupted one resumes from ``last.ckpt``);
-each checkpoint's episodes go to ``<out>/<run>/eval/step<S>.jsonl`` and the runner skips those already there.
-``summary.json`` is rewritten (atomically) after every evaluation; ``python benchmarks/collapse_study.py --report``
-only rebuilds the tables from what exists.
+every evaluation appends one JSON line per episode to ``<out>/<run>/eval/step=<S>/<part>.jsonl`` and skips the
+episodes already there; the sweep's choice is frozen in ``<out>/severity.json`` once the sweep is complete. After
+every job the report (:func:`lightning_vrob.report.write_report`: Tables 1/3/7, McNemar against SFT, reliance maps,
+curves, probe-vs-rollout Spearman) is rebuilt in ``<out>/report`` and ``<out>/summary.json`` is rewritten
+atomically, with the remaining-time estimate.
 
     OMP_NUM_THREADS=1 HF_HUB_OFFLINE=1 MUJOCO_GL=egl .venv/bin/python benchmarks/collapse_study.py [--quick]
+    .venv/bin/python benchmarks/collapse_study.py --plan      # the jobs, what is done and the projected time
+    .venv/bin/python benchmarks/collapse_study.py --report    # only rebuild the report from what exists
 """
 
 from __future__ import annotations
@@ -28,10 +40,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import os
+import shutil
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -42,92 +55,145 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
-import torch  # noqa: E402
 import yaml  # noqa: E402
 
 from lightning_vrob.conditions import SHIFT_AXES  # noqa: E402
-from lightning_vrob.metrics import collapse_index_interval, wilson_interval  # noqa: E402
-from lightning_vrob.recipe import (  # noqa: E402
-    DataConfig,
-    FastATConfig,
-    ModelConfig,
-    ProbeConfig,
-    RolloutConfig,
-    TrainConfig,
-    ViewSwapConfig,
-    run,
-)
+from lightning_vrob.metrics import POOLED, success_stats  # noqa: E402
 
 PRESET = REPO / "recipes" / "configs" / "cpu_policy.yaml"
-CHECKPOINT_CONDITIONS = ["clean", "blackout_third", "blackout_wrist", "gray_third", "gray_wrist"]
-FINAL_VIEW_CONDITIONS = [f"blur_{v}_{s}" for s in (6, 8, 16) for v in ("third", "wrist")]
+SUITE = "libero_spatial"
+CHECKPOINT_CONDITIONS = ("clean", "blackout_third", "blackout_wrist", "gray_third", "gray_wrist")
+FINAL_VIEW_CONDITIONS = tuple(f"blur_{v}_{s}" for s in (6, 8) for v in ("third", "wrist"))
+BAND = (0.2, 0.8)  # the SFT success band a shift severity is chosen in (issue 12)
+DEFAULT_S_PER_EPISODE = 4.5  # 2 workers, before this process has measured its own
+DEFAULT_S_PER_STEP = 0.08
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class Run:
     """One training configuration of the study."""
 
     name: str
     seed: int = 0
-    at: dict[str, Any] = dataclasses.field(default_factory=dict)
-    swap: dict[str, Any] = dataclasses.field(default_factory=dict)
+    at: tuple[tuple[str, Any], ...] = ()
+    swap: tuple[tuple[str, Any], ...] = ()
     init_from_sft: bool = False  # SFT K steps (the matching seed's sft run) -> this run for N - K steps
-    tags: tuple[str, ...] = ()
+    attacked: str = "none"  # Table 7 tag
 
     @property
     def key(self) -> str:
         return f"{self.name}_s{self.seed}"
 
+    @property
+    def parent(self) -> Run | None:
+        return Run("sft", self.seed) if self.init_from_sft else None
 
-AT2 = {"enabled": True, "eps": 2 / 255, "norm": "linf", "ramp_steps": 250}
+
+AT2 = (("enabled", True), ("eps", 2 / 255), ("norm", "linf"), ("ramp_steps", 250))
+SWAP = (("enabled", True), ("prob", 0.25))
 
 
-def study_runs(seeds: int) -> list[Run]:
-    first = []
-    for s in range(seeds):
-        first += [
-            Run("sft", s, tags=("sft",)),
-            Run("direct_at", s, at={**AT2, "views": "both"}, tags=("at", "both")),
-            Run("sft_swap", s, swap={"enabled": True, "prob": 0.25}, init_from_sft=True, tags=("swap",)),
-        ]
-    rest = [
-        Run("sft_at", 0, at={**AT2}, init_from_sft=True, tags=("at", "both")),
+def _with(base: tuple[tuple[str, Any], ...], **kw: Any) -> tuple[tuple[str, Any], ...]:
+    return tuple({**dict(base), **kw}.items())
+
+
+def first_runs(seed: int) -> list[Run]:
+    return [
+        Run("sft", seed),
+        Run("direct_at", seed, at=_with(AT2, views="both"), attacked="both"),
+        Run("sft_swap", seed, swap=SWAP, init_from_sft=True),
+    ]
+
+
+def other_runs() -> list[Run]:
+    return [
+        Run("sft_at", 0, at=AT2, init_from_sft=True, attacked="both"),
         Run(
             "sft_atswap",
             0,
-            at={**AT2, "prob": 0.75},
-            swap={"enabled": True, "prob": 0.25, "exclusive_with_at": True},
+            at=_with(AT2, prob=0.75),
+            swap=_with(SWAP, exclusive_with_at=True),
             init_from_sft=True,
-            tags=("at", "swap", "both"),
-        ),
-        Run("at_third", 0, at={**AT2, "views": "third"}, tags=("at", "third")),
-        Run("at_wrist", 0, at={**AT2, "views": "wrist"}, tags=("at", "wrist")),
-        Run("direct_at4", 0, at={**AT2, "eps": 4 / 255}, tags=("at", "both")),
+            attacked="both",
+        ),  # fmt: skip
+        Run("at_third", 0, at=_with(AT2, views="third"), attacked="third"),
+        Run("at_wrist", 0, at=_with(AT2, views="wrist"), attacked="wrist"),
+        Run("direct_at4", 0, at=_with(AT2, eps=4 / 255), attacked="both"),
     ]
-    return first + rest
 
 
-# ------------------------------------------------------------------------------------------------ configuration
-def base_config(args) -> dict[str, Any]:
-    cfg = yaml.safe_load(PRESET.read_text())
-    cfg["train"].update(
-        max_steps=args.steps, val_every_n_steps=args.ckpt_every, checkpoint_every_n_steps=args.ckpt_every
+def all_runs(seeds: int) -> list[Run]:
+    return [r for s in range(seeds) for r in first_runs(s)] + other_runs()
+
+
+# ------------------------------------------------------------------------------------------------ protocol
+@dataclasses.dataclass
+class Protocol:
+    """What every run shares: steps, checkpoints, episodes, severities."""
+
+    out: Path
+    steps: int = 5000
+    sft_steps: int = 2000
+    ckpt_every: int = 1000
+    eval_steps: tuple[int, ...] = (2000, 4000, 5000)
+    tasks: tuple[int, ...] = (0, 1, 2, 3)
+    init_states: tuple[int, ...] = tuple(range(30, 40))
+    sweep_init_states: tuple[int, ...] = tuple(range(30, 35))
+    seen_init_states: tuple[int, ...] = tuple(range(1, 11))  # demo starts of every task (training episodes)
+    severities: tuple[int, ...] = (1, 2, 3, 4, 5)
+    workers: int = 2
+    max_steps: int | None = None  # rollout step limit (None: the suite's, 220 for libero_spatial)
+    seeds: int = 3
+    severity_override: dict[str, int] | None = None
+
+    def __post_init__(self) -> None:
+        if not 0 < self.sft_steps < self.steps:
+            raise ValueError(f"--sft-steps: expected 0 < K < --steps={self.steps}, got {self.sft_steps}")
+        bad = [s for s in self.eval_steps if s % self.ckpt_every or not self.sft_steps <= s <= self.steps]
+        if bad or self.sft_steps % self.ckpt_every:
+            raise ValueError(
+                f"--eval-steps {list(self.eval_steps)} / --sft-steps {self.sft_steps}: every checkpoint step must be a "
+                f"multiple of --ckpt-every={self.ckpt_every} in [K, N]"
+            )
+        if self.steps not in self.eval_steps:
+            raise ValueError(f"--eval-steps: must include the last step {self.steps}")
+
+    def describe(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["out"] = str(self.out)
+        d["preset"] = str(PRESET.relative_to(REPO))
+        d["suite"] = SUITE
+        d["episodes_per_condition"] = len(self.tasks) * len(self.init_states)
+        d["checkpoint_conditions"] = list(CHECKPOINT_CONDITIONS)
+        d["final_conditions"] = [*FINAL_VIEW_CONDITIONS, *SHIFT_AXES]
+        return d
+
+
+def recipe_configs(run_: Run, p: Protocol) -> dict[str, Any]:
+    """The recipe's configuration groups for one run (the preset with the run's AT / Swap and the study's steps)."""
+    from lightning_vrob.recipe import (
+        DataConfig,
+        FastATConfig,
+        ModelConfig,
+        ProbeConfig,
+        RolloutConfig,
+        TrainConfig,
+        ViewSwapConfig,
     )
-    cfg["rollout"]["enabled"] = False  # rollouts are run per checkpoint below, resumably
-    cfg["probe"].update(enabled=True, at_start=True)
-    return cfg
 
-
-def configs_for(run_: Run, args) -> dict[str, Any]:
-    cfg = base_config(args)
+    cfg = yaml.safe_load(PRESET.read_text())
     g = {k: dict(cfg.get(k, {})) for k in ("data", "model", "train", "probe", "rollout")}
-    g["train"].update(seed=run_.seed, output_dir=str(args.out), run_name=run_.key, ckpt_path="last")
-    g["data"]["seed"] = 0  # the same split and data order for every run: seeds vary the initialisation only
-    g["at"] = dict(run_.at)
-    g["swap"] = dict(run_.swap)
-    if run_.init_from_sft:
-        sft = Path(args.out) / f"sft_s{run_.seed}" / "checkpoints" / f"step{args.sft_steps:06d}.ckpt"
-        g["train"].update(init_from=str(sft), max_steps=args.steps - args.sft_steps)
+    g["train"].update(
+        max_steps=p.steps, val_every_n_steps=p.ckpt_every, checkpoint_every_n_steps=p.ckpt_every, seed=run_.seed,
+        output_dir=str(p.out), run_name=run_.key, ckpt_path="last",
+    )  # fmt: skip
+    g["data"]["tasks"] = list(p.tasks)  # the study's tasks are trained and evaluated
+    g["data"]["seed"] = 0  # the same demos, split and data order for every run: seeds vary the initialisation
+    g["rollout"]["enabled"] = False  # rolled out per checkpoint below, resumably
+    g["probe"].update(enabled=True, at_start=True)
+    g["at"], g["swap"] = dict(run_.at), dict(run_.swap)
+    if run_.parent is not None:
+        g["train"].update(init_from=str(checkpoint(run_.parent, p, p.sft_steps)), max_steps=p.steps - p.sft_steps)
     classes = dict(
         data=DataConfig, model=ModelConfig, train=TrainConfig, at=FastATConfig, swap=ViewSwapConfig,
         probe=ProbeConfig, rollout=RolloutConfig,
@@ -135,186 +201,425 @@ def configs_for(run_: Run, args) -> dict[str, Any]:
     return {k: cls(**g.get(k, {})) for k, cls in classes.items()}
 
 
-def step_offset(run_: Run, args) -> int:
-    return args.sft_steps if run_.init_from_sft else 0
+def offset(run_: Run, p: Protocol) -> int:
+    """Global step of the run's own step 0."""
+    return p.sft_steps if run_.parent is not None else 0
 
 
-# ------------------------------------------------------------------------------------------------ training
-def train(run_: Run, args) -> Path:
-    cfg = configs_for(run_, args)
-    run_dir = Path(args.out) / run_.key
-    done = run_dir / "summary.json"
-    if done.exists():
-        return run_dir
-    t0 = time.perf_counter()
-    print(f"[train] {run_.key}: {cfg['train'].max_steps} steps", flush=True)
-    run(**cfg)
-    print(f"[train] {run_.key}: {time.perf_counter() - t0:.0f} s", flush=True)
-    return run_dir
+def checkpoint(run_: Run, p: Protocol, global_step: int) -> Path:
+    if run_.parent is not None and global_step == p.sft_steps:
+        return checkpoint(run_.parent, p, global_step)
+    return p.out / run_.key / "checkpoints" / f"step{global_step - offset(run_, p):06d}.ckpt"
 
 
-def checkpoint_for(run_: Run, args, global_step: int) -> Path | None:
-    local = global_step - step_offset(run_, args)
-    if local <= 0:
-        if run_.init_from_sft and local == 0:
-            return Path(args.out) / f"sft_s{run_.seed}" / "checkpoints" / f"step{args.sft_steps:06d}.ckpt"
-        return None
-    p = Path(args.out) / run_.key / "checkpoints" / f"step{local:06d}.ckpt"
-    return p if p.exists() else None
+def trained(run_: Run, p: Protocol) -> bool:
+    return (p.out / run_.key / "summary.json").is_file()
 
 
-# ------------------------------------------------------------------------------------------------ evaluation
-def evaluate(run_: Run, args, global_step: int, conditions: list[str], severity: dict[str, int] | None = None) -> Path:
+# ------------------------------------------------------------------------------------------------ jobs
+@dataclasses.dataclass
+class Job:
+    """One resumable unit of work: train a run, or roll out one checkpoint under some conditions."""
+
+    kind: str  # train | eval | copy | seen | sweep | final
+    run: Run
+    step: int = 0
+    part: str = ""
+    conditions: tuple[str, ...] = ()
+
+    @property
+    def label(self) -> str:
+        return f"{self.kind} {self.run.key}" + (f" @{self.step} {self.part}" if self.kind != "train" else "")
+
+
+def eval_file(p: Protocol, run_: Run, step: int, part: str) -> Path:
+    return p.out / run_.key / "eval" / f"step={step}" / f"{part}.jsonl"
+
+
+def seen_file(p: Protocol, run_: Run, step: int) -> Path:
+    """Clean rollouts from *training* init states (kept outside the run folder: not in its held-out tables)."""
+    return p.out / "seen" / run_.key / f"step={step}.jsonl"
+
+
+def sweep_file(p: Protocol) -> Path:
+    """The sweep's episodes (every axis and severity in one file: the records carry their severity)."""
+    return p.out / "sweep" / Run("sft", 0).key / f"step={p.steps}.jsonl"
+
+
+def plan(p: Protocol, runs: Sequence[Run]) -> list[Job]:
+    """Every job, in the order that finishes the most informative comparisons first."""
+    keys = {r.key for r in runs}
+    groups = [[r for r in first_runs(0) if r.key in keys]]
+    groups += [[r for r in first_runs(s) if r.key in keys] for s in range(1, p.seeds)]
+    groups += [[r] for r in other_runs() if r.key in keys]
+    last, earlier = p.steps, [s for s in p.eval_steps if s != p.steps]
+    jobs: list[Job] = []
+    for group in groups:
+        for r in group:
+            if r.parent is not None and r.parent.key not in {j.run.key for j in jobs if j.kind == "train"}:
+                jobs.append(Job("train", r.parent))
+            jobs += [Job("train", r), Job("eval", r, last, "views", CHECKPOINT_CONDITIONS)]
+        for r in group:
+            for s in earlier:
+                shared = r.parent is not None and s == p.sft_steps
+                jobs.append(Job("copy" if shared else "eval", r, s, "views", CHECKPOINT_CONDITIONS))
+            if r.name == "sft":
+                jobs.append(Job("seen", r, last, "seen", ("clean",)))
+        for r in group:
+            if not any(j.kind == "sweep" for j in jobs):  # the final shift axes need the SFT sweep's severities
+                jobs += [Job("train", Run("sft", 0)), Job("sweep", Run("sft", 0), last, "sweep", SHIFT_AXES)]
+            jobs.append(Job("final", r, last, "final", (*FINAL_VIEW_CONDITIONS, *SHIFT_AXES)))
+    seen: set[tuple[str, str, int, str]] = set()
+    unique = []
+    for j in jobs:
+        k = (j.kind, j.run.key, j.step, j.part)
+        if k not in seen:
+            seen.add(k)
+            unique.append(j)
+    return unique
+
+
+def episode_specs(p: Protocol, conditions: Sequence[str], init_states: Sequence[int], severity: dict[str, int] | None):
     from lightning_vrob.callbacks.closed_loop_eval import build_episode_plan
-    from lightning_vrob.module import MultiViewVLAModule
-    from lightning_vrob.sim.rollout import run_episodes
 
-    ckpt = checkpoint_for(run_, args, global_step)
-    if ckpt is None:
-        raise FileNotFoundError(f"{run_.key}: no checkpoint for global step {global_step}")
-    out = Path(args.out) / run_.key / "eval" / f"step{global_step:06d}.jsonl"
-    out.parent.mkdir(parents=True, exist_ok=True)
     specs = []
     for cond in conditions:
         sev = (severity or {}).get(cond)
-        specs += build_episode_plan(["libero_spatial"], args.tasks, args.init_states, [cond], seed=0, severity=sev)
-    policy = MultiViewVLAModule.load_from_checkpoint(str(ckpt), map_location="cpu", weights_only=True).eval()
-    t0 = time.perf_counter()
-    results = run_episodes(policy, specs, num_workers=args.workers, results_path=out, image_size=128)
-    dt = time.perf_counter() - t0
-    if dt > 1:
-        print(f"[eval] {run_.key} step {global_step}: {len(results)} episodes ({', '.join(conditions)}) in {dt:.0f} s")
-    return out
+        specs += build_episode_plan([SUITE], list(p.tasks), list(init_states), [cond], seed=0, severity=sev)
+    return specs
 
 
-def load_records(path: Path) -> list[dict[str, Any]]:
-    rows: dict[str, dict[str, Any]] = {}
-    if path.exists():
+def done_keys(path: Path) -> set[str]:
+    from lightning_vrob.sim.rollout import EpisodeSpec
+
+    keys: set[str] = set()
+    if path.is_file():
         for line in path.read_text().splitlines():
             try:
                 r = json.loads(line)
-            except json.JSONDecodeError:
+                spec = EpisodeSpec(r["suite"], r["task_id"], r["init_state"], r["condition"], r["seed"], r["severity"])
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError):
                 continue  # a torn last line of an interrupted run
-            key = f"{r['suite']}/{r['task_id']}/{r['init_state']}/{r['condition']}/{r['seed']}"
-            rows[key] = r
-    return list(rows.values())
+            keys.add(spec.key)
+    return keys
 
 
-def summarise_step(records: list[dict[str, Any]]) -> dict[str, Any]:
-    by_cond: dict[str, list[dict[str, Any]]] = {}
-    for r in records:
-        by_cond.setdefault(r["condition"], []).append(r)
-    out: dict[str, Any] = {"conditions": {}}
-    for cond, rs in sorted(by_cond.items()):
-        k, n = sum(bool(r["success"]) for r in rs), len(rs)
-        lo, hi = wilson_interval(k, n)
-        out["conditions"][cond] = {"k": k, "n": n, "rate": k / n if n else math.nan, "lo": lo, "hi": hi}
-    if all(c in by_cond for c in ("clean", "blackout_third", "blackout_wrist")):
-        ep = lambda r: (r["task_id"], r["init_state"], r["seed"])  # noqa: E731 - pairing key
-        idx = {
-            c: {ep(r): bool(r["success"]) for r in by_cond[c]} for c in ("clean", "blackout_third", "blackout_wrist")
-        }
-        common = sorted(set(idx["clean"]) & set(idx["blackout_third"]) & set(idx["blackout_wrist"]))
-        c, t, w = ([idx[x][e] for e in common] for x in ("clean", "blackout_third", "blackout_wrist"))
-        from lightning_vrob.metrics import collapse_index, regime
+def records(path: Path) -> list[dict[str, Any]]:
+    from lightning_vrob.report.loading import read_rollouts_jsonl
 
-        sc, st, sw = (sum(v) / len(v) for v in (c, t, w))
-        out["collapse_index"] = collapse_index(sc, st, sw)
-        out["collapse_index_ci"] = collapse_index_interval(c, t, w)
-        out["regime"] = regime(sc, st, sw)
-        out["reliance_third"] = (sw - st) / max(sc, 1e-6)
+    return read_rollouts_jsonl(path)[0] if path.is_file() else []
+
+
+# ------------------------------------------------------------------------------------------------ severities
+def sweep_rates(p: Protocol) -> dict[str, dict[int, dict[str, float]]]:
+    """``axis -> severity -> {k, n, rate, lo, hi}`` of what the sweep has measured."""
+    out: dict[str, dict[int, dict[str, float]]] = {}
+    recs = records(sweep_file(p))
+    for axis in SHIFT_AXES:
+        for sev in p.severities:
+            mine = [r for r in recs if r.get("condition") == axis and r.get("severity") == sev]
+            if mine:
+                st = success_stats(mine)[axis][POOLED]
+                out.setdefault(axis, {})[sev] = {
+                    "k": st.successes, "n": st.completed, "rate": st.rate, "lo": st.interval[0], "hi": st.interval[1],
+                }  # fmt: skip
     return out
 
 
-def write_summary(args, runs: list[Run]) -> dict[str, Any]:
-    summary: dict[str, Any] = {"protocol": protocol(args), "runs": {}}
+def sweep_todo(p: Protocol, axis: str) -> list[int]:
+    """Severities still to run for ``axis``: in increasing order, stopping above one where SFT is at 0 (floor)."""
+    rates = sweep_rates(p).get(axis, {})
+    todo = []
+    n_want = len(p.tasks) * len(p.sweep_init_states)
+    for sev in p.severities:
+        got = rates.get(sev)
+        if got and got["n"] >= n_want:
+            if got["k"] == 0:  # the floor: harder severities cannot be in the band (assumes monotone difficulty)
+                break
+            continue
+        todo.append(sev)
+        break  # the next severity depends on this one's result
+    return todo
+
+
+def choose_severity(rates: dict[int, dict[str, float]]) -> tuple[int | None, str]:
+    """The severity whose rate is in :data:`BAND`, nearest 50 % (ties: the milder); else the nearest to the band."""
+    if not rates:
+        return None, "not measured"
+    lo, hi = BAND
+    inside = [s for s, r in rates.items() if lo <= r["rate"] <= hi]
+    if inside:
+        return min(inside, key=lambda s: (abs(rates[s]["rate"] - 0.5), s)), "in band"
+    dist = lambda s: max(lo - rates[s]["rate"], rates[s]["rate"] - hi)  # noqa: E731
+    best = min(rates, key=lambda s: (dist(s), s))
+    return best, f"no severity in band: nearest {rates[best]['rate']:.2f}"
+
+
+def severities(p: Protocol) -> dict[str, int]:
+    """The frozen per-axis severities (``severity.json``), or the override; raises if the sweep is unfinished."""
+    if p.severity_override:
+        return dict(p.severity_override)
+    path = p.out / "severity.json"
+    if path.is_file():
+        return {k: int(v["severity"]) for k, v in json.loads(path.read_text()).items()}
+    raise RuntimeError("the severity sweep has not finished; run the sweep job first (or pass --severity)")
+
+
+def freeze_severities(p: Protocol) -> dict[str, Any]:
+    rates = sweep_rates(p)
+    choice = {}
+    for axis in SHIFT_AXES:
+        sev, why = choose_severity(rates.get(axis, {}))
+        if sev is None:
+            raise RuntimeError(f"sweep: no measurement for axis {axis!r}")
+        choice[axis] = {"severity": sev, "why": why, "rate": rates[axis][sev]["rate"]}
+    _write_json(p.out / "severity.json", choice)
+    return choice
+
+
+# ------------------------------------------------------------------------------------------------ execution
+class Clock:
+    """Measured costs of this process (seconds per training step and per episode), for the estimate."""
+
+    def __init__(self) -> None:
+        self.train_s = self.train_steps = self.eval_s = self.episodes = 0.0
+
+    @property
+    def s_per_step(self) -> float:
+        return self.train_s / self.train_steps if self.train_steps else DEFAULT_S_PER_STEP
+
+    @property
+    def s_per_episode(self) -> float:
+        return self.eval_s / self.episodes if self.episodes >= 5 else DEFAULT_S_PER_EPISODE
+
+
+def rollout(p: Protocol, run_: Run, step: int, specs: list[Any], path: Path, clock: Clock, label: str) -> None:
+    from lightning_vrob.module import MultiViewVLAModule
+    from lightning_vrob.sim.rollout import run_episodes
+
+    todo = [s for s in specs if s.key not in done_keys(path)]
+    if not todo:
+        return
+    ckpt = checkpoint(run_, p, step)
+    if not ckpt.is_file():
+        raise FileNotFoundError(f"{run_.key}: no checkpoint for global step {step} ({ckpt})")
+    policy = MultiViewVLAModule.load_from_checkpoint(str(ckpt), map_location="cpu", weights_only=True).eval()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _write_json(path.parent / "summary.json", {"step": step})  # the checkpoint's global step, for the report
+    t0 = time.perf_counter()
+    run_episodes(policy, specs, num_workers=p.workers, results_path=path, image_size=128, max_steps=p.max_steps)
+    dt = time.perf_counter() - t0
+    clock.eval_s += dt
+    clock.episodes += len(todo)
+    print(f"[{label}] {len(todo)} episodes in {dt:.0f} s", flush=True)
+
+
+def execute(job: Job, p: Protocol, clock: Clock) -> None:
+    if job.kind == "train":
+        if trained(job.run, p):
+            return
+        from lightning_vrob.recipe import run
+
+        cfg = recipe_configs(job.run, p)
+        t0 = time.perf_counter()
+        print(f"[train] {job.run.key}: {cfg['train'].max_steps} steps", flush=True)
+        run(**cfg)
+        dt = time.perf_counter() - t0
+        clock.train_s += dt
+        clock.train_steps += cfg["train"].max_steps
+        print(f"[train] {job.run.key}: {dt:.0f} s", flush=True)
+    elif job.kind == "eval":
+        specs = episode_specs(p, job.conditions, p.init_states, None)
+        rollout(p, job.run, job.step, specs, eval_file(p, job.run, job.step, job.part), clock, job.label)
+    elif job.kind == "seen":
+        specs = episode_specs(p, job.conditions, p.seen_init_states, None)
+        rollout(p, job.run, job.step, specs, seen_file(p, job.run, job.step), clock, job.label)
+    elif job.kind == "copy":  # an SFT->X run's first checkpoint is its parent's: reuse those episodes
+        src, dst = eval_file(p, job.run.parent, job.step, job.part), eval_file(p, job.run, job.step, job.part)
+        if not dst.is_file():
+            execute(Job("eval", job.run.parent, job.step, job.part, job.conditions), p, clock)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            _write_json(dst.parent / "summary.json", {"step": job.step, "copied_from": str(src)})
+            shutil.copyfile(src, dst.with_suffix(".tmp"))
+            os.replace(dst.with_suffix(".tmp"), dst)
+    elif job.kind == "sweep":
+        if (p.out / "severity.json").is_file() or p.severity_override:
+            return
+        while True:  # rounds: every axis's next severity in one rollout call
+            todo = [(a, s) for a in SHIFT_AXES for s in sweep_todo(p, a)]
+            if not todo:
+                break
+            specs = [sp for a, sev in todo for sp in episode_specs(p, [a], p.sweep_init_states, {a: sev})]
+            rollout(p, job.run, job.step, specs, sweep_file(p), clock, job.label)
+        print(f"[sweep] chosen severities: {freeze_severities(p)}", flush=True)
+    elif job.kind == "final":  # blur of each view and the shift axes at the sweep's severities
+        specs = episode_specs(p, job.conditions, p.init_states, severities(p))
+        rollout(p, job.run, job.step, specs, eval_file(p, job.run, job.step, job.part), clock, job.label)
+    else:
+        raise ValueError(f"job kind: unknown {job.kind!r}")
+
+
+def remaining(job: Job, p: Protocol) -> tuple[int, int]:
+    """(training steps, episodes) still to do for ``job`` (the sweep counts its unmeasured severities)."""
+    if job.kind == "train":
+        if trained(job.run, p):
+            return 0, 0
+        steps = p.steps - offset(job.run, p)
+        ckpts = sorted((p.out / job.run.key / "checkpoints").glob("step*.ckpt"))
+        done = int(ckpts[-1].stem[4:]) if ckpts else 0
+        return max(steps - done, 0), 0
+    if job.kind == "copy":
+        return 0, 0  # no rollout: the parent's eval job counts those episodes
+    if job.kind == "sweep":
+        if (p.out / "severity.json").is_file() or p.severity_override:
+            return 0, 0
+        n = len(p.tasks) * len(p.sweep_init_states)
+        measured = sweep_rates(p)
+        left = sum(1 for a in SHIFT_AXES for s in p.severities if s not in measured.get(a, {}))
+        return 0, n * min(left, 3 * len(SHIFT_AXES))  # the floor rule usually stops an axis by severity 3
+    if job.kind == "seen":
+        n = len(p.tasks) * len(p.seen_init_states)
+        return 0, max(n - len(done_keys(seen_file(p, job.run, job.step))), 0)
+    n = len(p.tasks) * len(p.init_states) * len(job.conditions)
+    return 0, max(n - len(done_keys(eval_file(p, job.run, job.step, job.part))), 0)
+
+
+def estimate(jobs: Sequence[Job], p: Protocol, clock: Clock) -> tuple[float, int, int]:
+    steps = episodes = 0
+    for j in jobs:
+        s, e = remaining(j, p)
+        steps, episodes = steps + s, episodes + e
+    return steps * clock.s_per_step + episodes * clock.s_per_episode, steps, episodes
+
+
+# ------------------------------------------------------------------------------------------------ report
+def report(p: Protocol, runs: Sequence[Run], progress: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Rebuild ``<out>/report`` (the library's report on every run with episodes) and ``<out>/summary.json``."""
+    from lightning_vrob.report import load_run, write_report
+
+    loaded = []
     for r in runs:
-        d = Path(args.out) / r.key
-        entry: dict[str, Any] = {"name": r.name, "seed": r.seed, "tags": list(r.tags), "steps": {}}
-        for f in sorted((d / "eval").glob("step*.jsonl")):
-            entry["steps"][int(f.stem[4:])] = summarise_step(load_records(f))
-        metrics = d / "csv" / "metrics.csv"
-        if metrics.exists():
-            entry["metrics_csv"] = str(metrics)
-        summary["runs"][r.key] = entry
-    path = Path(args.out) / "summary.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(summary, indent=2, default=str))
-    os.replace(tmp, path)
+        d = p.out / r.key
+        if not (d / "eval").is_dir():
+            continue
+        data = load_run(d, r.key)
+        if offset(r, p) and not data.metrics.empty:  # the CSV log counts the run's own steps; report global ones
+            data.metrics["step"] = data.metrics["step"] + offset(r, p)
+        loaded.append(data)
+    summary: dict[str, Any] = {"protocol": p.describe(), "progress": progress or {}, "sweep": {}}
+    for axis, by_sev in sweep_rates(p).items():
+        summary["sweep"][axis] = {str(s): v for s, v in sorted(by_sev.items())}
+    sev_path = p.out / "severity.json"
+    summary["seen"] = {}
+    for f in sorted((p.out / "seen").glob("*/step=*.jsonl")):
+        st = success_stats(records(f)).get("clean", {}).get(POOLED)
+        if st is not None:
+            summary["seen"][f"{f.parent.name}@{f.stem[5:]}"] = {"k": st.successes, "n": st.completed, "rate": st.rate,
+                                                                "lo": st.interval[0], "hi": st.interval[1]}  # fmt: skip
+    summary["severity"] = json.loads(sev_path.read_text()) if sev_path.is_file() else None
+    if loaded:
+        baseline = "sft_s0" if any(d.name == "sft_s0" for d in loaded) else None
+        at_views = {r.key: r.attacked for r in runs if any(d.name == r.key for d in loaded)}
+        written = write_report(loaded, p.out / "report", baseline=baseline, at_views=at_views)
+        summary["report"] = {k: str(v) for k, v in written.items()}
+    _write_json(p.out / "summary.json", summary)
     return summary
 
 
-def protocol(args) -> dict[str, Any]:
-    return {
-        "preset": str(PRESET.relative_to(REPO)),
-        "steps": args.steps,
-        "sft_steps": args.sft_steps,
-        "checkpoints": eval_steps(args),
-        "tasks": args.tasks,
-        "heldout_init_states": args.init_states,
-        "episodes_per_condition": len(args.tasks) * len(args.init_states),
-        "severity": args.severity,
-    }
-
-
-def eval_steps(args) -> list[int]:
-    return sorted({args.sft_steps, *range(args.ckpt_every * 2, args.steps + 1, args.ckpt_every * 2), args.steps})
+def _write_json(path: Path, obj: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=str))
+    os.replace(tmp, path)
 
 
 # ------------------------------------------------------------------------------------------------ main
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", type=Path, default=REPO / "runs" / "study")
-    p.add_argument("--quick", action="store_true", help="every stage at toy size (< 15 min): 2 runs, 300 steps")
-    p.add_argument("--steps", type=int, default=5000)
-    p.add_argument("--sft-steps", type=int, default=1000, help="SFT steps before the SFT->X continuations")
-    p.add_argument("--ckpt-every", type=int, default=1000)
-    p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--tasks", type=int, nargs="+", default=[0, 1, 2, 3])
-    p.add_argument("--init-states", type=int, nargs="+", default=list(range(30, 40)))
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--severity", type=json.loads, default={a: 3 for a in SHIFT_AXES},
-                   help="JSON axis -> severity for the final shift-axis evaluation")  # fmt: skip
-    p.add_argument("--only", nargs="*", default=None, help="run keys to run (default: all, in order)")
-    p.add_argument("--report", action="store_true", help="only rebuild summary.json from what exists")
-    args = p.parse_args(argv)
-    if args.quick:
-        args.out = args.out.with_name(args.out.name + "_quick")
-        args.steps, args.sft_steps, args.ckpt_every, args.seeds = 300, 100, 100, 1
-        args.tasks, args.init_states = [0, 1], [30]
-    runs = study_runs(args.seeds)
-    if args.quick:
+def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace]:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=Path, default=REPO / "runs" / "study")
+    ap.add_argument("--quick", action="store_true",
+                    help="every stage at toy size (< 15 min): 3 runs x 300 steps, 1 task x 1 init state, 40-step "
+                         "episodes, severities 1 and 3")  # fmt: skip
+    ap.add_argument("--steps", type=int, default=5000)
+    ap.add_argument("--sft-steps", type=int, default=2000, help="SFT steps before the SFT->X continuations")
+    ap.add_argument("--ckpt-every", type=int, default=1000)
+    ap.add_argument("--eval-steps", type=int, nargs="+", default=[2000, 4000, 5000])
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--tasks", type=int, nargs="+", default=[0, 1, 2, 3])
+    ap.add_argument("--init-states", type=int, nargs="+", default=list(range(30, 40)))
+    ap.add_argument("--sweep-init-states", type=int, nargs="+", default=list(range(30, 35)))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--severity", type=json.loads, default=None,
+                    help="JSON axis -> severity: skip the sweep and use these")  # fmt: skip
+    ap.add_argument("--only", nargs="*", default=None, help="run keys (e.g. sft_s0 direct_at_s0); default: all")
+    ap.add_argument("--max-jobs", type=int, default=None, help="stop after this many jobs that did work")
+    ap.add_argument("--plan", action="store_true", help="print the jobs, what is left and the estimate; run nothing")
+    ap.add_argument("--report", action="store_true", help="only rebuild the report and summary.json")
+    a = ap.parse_args(argv)
+    kw: dict[str, Any] = dict(
+        out=a.out, steps=a.steps, sft_steps=a.sft_steps, ckpt_every=a.ckpt_every, eval_steps=tuple(a.eval_steps),
+        tasks=tuple(a.tasks), init_states=tuple(a.init_states), sweep_init_states=tuple(a.sweep_init_states),
+        workers=a.workers, seeds=a.seeds, severity_override=a.severity,
+    )  # fmt: skip
+    if a.quick:
+        kw.update(
+            out=a.out.with_name(a.out.name + "_quick"), steps=300, sft_steps=100, ckpt_every=100, eval_steps=(100, 300),
+            tasks=(0,), init_states=(30,), sweep_init_states=(30,), seen_init_states=(1,), severities=(1, 3), max_steps=40, seeds=1,
+        )  # fmt: skip
+    try:
+        return Protocol(**kw), a
+    except ValueError as err:
+        ap.error(str(err))
+        raise  # unreachable: ap.error exits
+
+
+def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | None = None) -> int:
+    p, a = parse_args(argv)
+    runs = all_runs(p.seeds)
+    if a.quick:
         runs = [r for r in runs if r.name in ("sft", "direct_at", "sft_swap")]
-    if args.only:
-        runs = [r for r in runs if r.key in args.only]
-    if args.report:
-        print(json.dumps(write_summary(args, runs), indent=1, default=str)[:4000])
+    if a.only:
+        unknown = sorted(set(a.only) - {r.key for r in runs})
+        if unknown:
+            raise SystemExit(f"--only: unknown run keys {unknown}; the runs are {[r.key for r in runs]}")
+        runs = [r for r in runs if r.key in a.only]
+    jobs = plan(p, runs)
+    clock = Clock()
+    if a.report:
+        print(json.dumps(report(p, runs), indent=1, default=str)[:4000])
         return 0
-    torch.set_num_threads(1)
-    t_start = time.perf_counter()
-    phases = len(runs) * (1 + len(eval_steps(args)))
-    done_phases = 0
-    for r in runs:
-        if r.init_from_sft:  # its SFT parent must exist first
-            train(Run("sft", r.seed, tags=("sft",)), args)
-        train(r, args)
-        done_phases += 1
-        for s in eval_steps(args):
-            if checkpoint_for(r, args, s) is None:
-                continue
-            conds = list(CHECKPOINT_CONDITIONS)
-            evaluate(r, args, s, conds)
-            if s == args.steps:
-                evaluate(r, args, s, FINAL_VIEW_CONDITIONS)
-                evaluate(r, args, s, list(args.severity), severity=args.severity)
-            done_phases += 1
-            write_summary(args, study_runs(args.seeds))
-            el = time.perf_counter() - t_start
-            left = el / done_phases * (phases - done_phases)
-            print(f"[progress] {done_phases}/{phases} phases, {el / 60:.1f} min elapsed, ~{left / 60:.0f} min left",
-                  flush=True)  # fmt: skip
-    write_summary(args, runs)
-    print(f"[done] {time.perf_counter() - t_start:.0f} s; summary in {args.out / 'summary.json'}")
+    total, steps, eps = estimate(jobs, p, clock)
+    print(f"[plan] {len(jobs)} jobs; left: {steps} training steps, ~{eps} episodes, ~{total / 60:.0f} min at "
+          f"{clock.s_per_step:.3f} s/step and {clock.s_per_episode:.1f} s/episode", flush=True)  # fmt: skip
+    if a.plan:
+        for j in jobs:
+            s, e = remaining(j, p)
+            print(f"  {j.label:<44} left: {s} steps, {e} episodes")
+        return 0
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    t_start, worked = time.perf_counter(), 0
+    for i, job in enumerate(jobs):
+        s, e = remaining(job, p)
+        if not (s or e) and job.kind not in ("copy", "sweep"):
+            continue
+        execute(job, p, clock)
+        worked += 1
+        if on_job is not None:
+            on_job(job)
+        left, _, _ = estimate(jobs[i + 1 :], p, clock)
+        elapsed = time.perf_counter() - t_start
+        progress = {"last_job": job.label, "jobs_done": i + 1, "jobs": len(jobs), "elapsed_s": round(elapsed),
+                    "left_s_estimate": round(left), "s_per_step": clock.s_per_step,
+                    "s_per_episode": clock.s_per_episode}  # fmt: skip
+        report(p, runs, progress)
+        print(f"[progress] {i + 1}/{len(jobs)} jobs ({job.label}); {elapsed / 60:.1f} min elapsed, ~{left / 60:.0f} min "
+              f"left", flush=True)  # fmt: skip
+        if a.max_jobs is not None and worked >= a.max_jobs:
+            break
+    report(p, runs, {"finished": worked and i == len(jobs) - 1, "elapsed_s": round(time.perf_counter() - t_start)})
+    print(f"[done] {time.perf_counter() - t_start:.0f} s; report in {p.out / 'report'}", flush=True)
     return 0
 
 

@@ -1,0 +1,161 @@
+"""The closed-loop study script (benchmarks/collapse_study.py): its plan, severity sweep rule and resumability.
+
+The pure parts run in the default suite; ``test_quick_study_runs_every_stage`` runs ``--quick`` end to end on the
+real simulator (every stage: training, checkpoint rollouts, the copy of a shared checkpoint, the sweep, the final
+conditions, the report) and then again to check that a rerun does no work.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def study():
+    spec = importlib.util.spec_from_file_location("_vrob_collapse_study", ROOT / "benchmarks" / "collapse_study.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses resolve string annotations through it
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _rates(**by_sev: tuple[int, int]) -> dict[int, dict[str, float]]:
+    return {int(s[1:]): {"k": k, "n": n, "rate": k / n} for s, (k, n) in by_sev.items()}
+
+
+def test_choose_severity_prefers_the_band_nearest_half(study):
+    assert study.choose_severity(_rates(s1=(18, 20), s2=(12, 20), s3=(5, 20))) == (2, "in band")
+    # a tie in distance from 50 %: the milder severity
+    assert study.choose_severity(_rates(s1=(14, 20), s2=(6, 20)))[0] == 1
+    sev, why = study.choose_severity(_rates(s1=(20, 20), s2=(19, 20)))
+    assert sev == 2 and why.startswith("no severity in band")
+    sev, why = study.choose_severity(_rates(s1=(1, 20), s2=(0, 20)))
+    assert sev == 1 and "0.05" in why
+    assert study.choose_severity({}) == (None, "not measured")
+
+
+def _write_sweep(study, p, axis: str, sev: int, k: int, n: int) -> None:
+    path = study.sweep_file(p)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows = [
+        {"suite": "libero_spatial", "task_id": 0, "init_state": 30 + i, "condition": axis, "seed": i,
+         "severity": sev, "success": i < k, "steps": 10, "wall_s": 1.0, "error": ""}
+        for i in range(n)
+    ]  # fmt: skip
+    with path.open("a") as f:
+        f.write("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def test_sweep_goes_up_until_the_floor_and_freezes_the_choice(study, tmp_path):
+    p = study.Protocol(out=tmp_path, tasks=(0,), sweep_init_states=tuple(range(30, 35)))
+    assert study.sweep_todo(p, "camera") == [1]
+    _write_sweep(study, p, "camera", 1, 4, 5)
+    assert study.sweep_todo(p, "camera") == [2]
+    _write_sweep(study, p, "camera", 2, 0, 5)
+    assert study.sweep_todo(p, "camera") == []  # 0/5 at severity 2: 3-5 are not run
+    _write_sweep(study, p, "camera", 3, 2, 3)  # an interrupted severity counts as not done
+    assert study.sweep_rates(p)["camera"][3]["n"] == 3
+    with pytest.raises(RuntimeError, match="sweep: no measurement for axis 'robot'"):
+        study.freeze_severities(p)
+    for axis in study.SHIFT_AXES[1:]:
+        _write_sweep(study, p, axis, 1, 3, 5)
+    choice = study.freeze_severities(p)
+    assert choice["camera"]["severity"] == 3 and choice["robot"]["severity"] == 1  # 2/3 is the nearest 50 %
+    assert study.severities(p) == {a: c["severity"] for a, c in choice.items()}
+
+
+def test_severities_need_the_finished_sweep_or_an_override(study, tmp_path):
+    p = study.Protocol(out=tmp_path)
+    with pytest.raises(RuntimeError, match="severity sweep has not finished"):
+        study.severities(p)
+    p = study.Protocol(out=tmp_path, severity_override={"camera": 2})
+    assert study.severities(p) == {"camera": 2}
+
+
+def test_plan_finishes_the_main_comparison_first(study, tmp_path):
+    p = study.Protocol(out=tmp_path, seeds=2)
+    jobs = study.plan(p, study.all_runs(2))
+    labels = [j.label for j in jobs]
+    assert labels[:6] == [
+        "train sft_s0", "eval sft_s0 @5000 views", "train direct_at_s0", "eval direct_at_s0 @5000 views",
+        "train sft_swap_s0", "eval sft_swap_s0 @5000 views",
+    ]  # fmt: skip
+    # the first SFT->X checkpoint is the SFT one: copied, not rolled out again
+    assert "copy sft_swap_s0 @2000 views" in labels and "eval sft_swap_s0 @2000 views" not in labels
+    assert labels.index("sweep sft_s0 @5000 sweep") < labels.index("final sft_s0 @5000 final")
+    assert labels.index("final sft_swap_s0 @5000 final") < labels.index("train sft_s1")
+    assert labels[-1] == "final direct_at4_s0 @5000 final"
+    assert len(labels) == len(set(labels))
+    # an SFT->X run alone still trains its parent first
+    only = [j.label for j in study.plan(p, [r for r in study.all_runs(1) if r.key == "sft_swap_s0"])]
+    assert only[:2] == ["train sft_s0", "train sft_swap_s0"]
+    # ... and the sweep its final shift axes need
+    assert only.index("sweep sft_s0 @5000 sweep") < only.index("final sft_swap_s0 @5000 final")
+
+
+def test_sft_continuations_use_global_steps(study, tmp_path):
+    p = study.Protocol(out=tmp_path)
+    swap = next(r for r in study.all_runs(1) if r.key == "sft_swap_s0")
+    assert study.checkpoint(swap, p, 2000) == tmp_path / "sft_s0" / "checkpoints" / "step002000.ckpt"
+    assert study.checkpoint(swap, p, 5000) == tmp_path / "sft_swap_s0" / "checkpoints" / "step003000.ckpt"
+    cfg = study.recipe_configs(swap, p)
+    assert cfg["train"].max_steps == 3000 and cfg["train"].init_from.endswith("sft_s0/checkpoints/step002000.ckpt")
+    assert cfg["swap"].enabled and cfg["swap"].prob == 0.25 and not cfg["at"].enabled
+    assert cfg["data"].seed == 0 and cfg["train"].seed == 0 and not cfg["rollout"].enabled
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--sft-steps", "6000"], "--sft-steps"),
+        (["--eval-steps", "2000", "4500", "5000"], "--eval-steps"),
+        (["--eval-steps", "2000", "4000"], "must include the last step"),
+    ],
+)
+def test_bad_protocol_is_a_usage_error(study, argv, match, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        study.main([*argv, "--out", str(tmp_path), "--plan"])
+    assert exc.value.code == 2 and match in capsys.readouterr().err
+
+
+def test_unknown_run_key_is_refused(study, tmp_path):
+    with pytest.raises(SystemExit, match="--only: unknown run keys \\['sft_s9'\\]"):
+        study.main(["--out", str(tmp_path), "--only", "sft_s9", "--plan"])
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_quick_study_runs_every_stage(study, tmp_path, capsys):
+    out = tmp_path / "study"
+    kinds: list[str] = []
+    argv = ["--quick", "--out", str(out), "--only", "sft_s0", "sft_swap_s0"]  # direct_at: covered elsewhere
+    assert study.main(argv, on_job=lambda j: kinds.append(j.kind)) == 0
+    quick = tmp_path / "study_quick"
+    assert {"train", "eval", "copy", "seen", "sweep", "final"} <= set(kinds)
+    summary = json.loads((quick / "summary.json").read_text())
+    assert summary["protocol"]["steps"] == 300 and set(summary["severity"]) == set(study.SHIFT_AXES)
+    for key in ("sft_s0", "sft_swap_s0"):
+        views = (quick / key / "eval" / "step=300" / "views.jsonl").read_text().splitlines()
+        assert len(views) == len(study.CHECKPOINT_CONDITIONS)
+        final = [json.loads(r) for r in (quick / key / "eval" / "step=300" / "final.jsonl").read_text().splitlines()]
+        chosen = {a: summary["severity"][a]["severity"] for a in study.SHIFT_AXES}
+        assert {r["condition"]: r["severity"] for r in final if r["condition"] in chosen} == chosen
+        assert {r["condition"] for r in final} == {*study.FINAL_VIEW_CONDITIONS, *study.SHIFT_AXES}
+    assert (quick / "sft_swap_s0" / "eval" / "step=100" / "views.jsonl").read_bytes() == (
+        quick / "sft_s0" / "eval" / "step=100" / "views.jsonl"
+    ).read_bytes()
+    table = (quick / "report" / "table.md").read_text()
+    assert "sft_swap_s0" in table and "Attack placement" in table and "global_step" not in table
+    assert summary["seen"]["sft_s0@300"]["n"] == 1
+    # a rerun finds everything done: no training, no episode
+    capsys.readouterr()
+    kinds.clear()
+    assert study.main(argv, on_job=lambda j: kinds.append(j.kind)) == 0
+    assert "[train]" not in capsys.readouterr().out and set(kinds) <= {"copy", "sweep"}
