@@ -300,7 +300,8 @@ def done_keys(path: Path) -> set[str]:
                 spec = EpisodeSpec(r["suite"], r["task_id"], r["init_state"], r["condition"], r["seed"], r["severity"])
             except (json.JSONDecodeError, KeyError, TypeError, ValueError):
                 continue  # a torn last line of an interrupted run
-            keys.add(spec.key)
+            if not r.get("error"):  # an episode without an outcome (crash, timeout) is run again
+                keys.add(spec.key)
     return keys
 
 
@@ -407,7 +408,15 @@ def rollout(p: Protocol, run_: Run, step: int, specs: list[Any], path: Path, clo
     path.parent.mkdir(parents=True, exist_ok=True)
     _write_json(path.parent / "summary.json", {"step": step})  # the checkpoint's global step, for the report
     t0 = time.perf_counter()
-    run_episodes(policy, specs, num_workers=p.workers, results_path=path, image_size=128, max_steps=p.max_steps)
+    run_episodes(
+        policy,
+        specs,
+        num_workers=p.workers,
+        results_path=path,
+        image_size=128,
+        max_steps=p.max_steps,
+        retry_errors=True,
+    )
     dt = time.perf_counter() - t0
     clock.eval_s += dt
     clock.episodes += len(todo)

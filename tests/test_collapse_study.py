@@ -159,3 +159,12 @@ def test_quick_study_runs_every_stage(study, tmp_path, capsys):
     kinds.clear()
     assert study.main(argv, on_job=lambda j: kinds.append(j.kind)) == 0
     assert "[train]" not in capsys.readouterr().out and set(kinds) <= {"copy", "sweep"}
+
+
+def test_episodes_without_an_outcome_are_run_again(study, tmp_path):
+    path = tmp_path / "views.jsonl"
+    base = {"suite": "libero_spatial", "task_id": 0, "condition": "clean", "seed": 0, "severity": None,
+            "success": False, "steps": 3, "wall_s": 1.0}  # fmt: skip
+    rows = [{**base, "init_state": 30, "error": ""}, {**base, "init_state": 31, "error": "worker died"}]
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"suite": "libero_sp')  # + a torn last line
+    assert study.done_keys(path) == {"libero_spatial/0/30/clean/-/0"}
