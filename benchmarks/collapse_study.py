@@ -5,10 +5,11 @@ scripted demos per task, small CNN at 64 px, 5000 steps) on the same demos, then
 the same held-out episodes (init states 30-39 of each task, never a demo's start; the same episode seeds for every
 run and condition, so every comparison is paired):
 
-  at 3 checkpoints (2000, 4000, 5000)  clean, blackout_third, blackout_wrist, gray_third, gray_wrist
+  at 3 checkpoints (2000, 4000, 5000)  clean, blackout_third, blackout_wrist
                                        (+ the offline probe, logged during training, also at step 0)
-  at the last one                      blur 6 / 8 of each view; the seven shift axes at the severities chosen
-                                       by the SFT sweep
+  at the last one                      gray_third / gray_wrist (the view replaced by its mean colour: no
+                                       information, none of a black frame's contrast), blur 6 / 8 of each view,
+                                       the seven shift axes at the severities chosen by the SFT sweep
   severity sweep (SFT seed 0, last)    each axis at severities 1..5 on 20 episodes (init states 30-34); per
                                        axis the severity whose SFT success is in [20 %, 80 %], nearest 50 %
 
@@ -62,8 +63,8 @@ from lightning_vrob.metrics import POOLED, success_stats  # noqa: E402
 
 PRESET = REPO / "recipes" / "configs" / "cpu_policy.yaml"
 SUITE = "libero_spatial"
-CHECKPOINT_CONDITIONS = ("clean", "blackout_third", "blackout_wrist", "gray_third", "gray_wrist")
-FINAL_VIEW_CONDITIONS = tuple(f"blur_{v}_{s}" for s in (6, 8) for v in ("third", "wrist"))
+CHECKPOINT_CONDITIONS = ("clean", "blackout_third", "blackout_wrist")
+FINAL_VIEW_CONDITIONS = ("gray_third", "gray_wrist", *(f"blur_{v}_{s}" for s in (6, 8) for v in ("third", "wrist")))
 BAND = (0.2, 0.8)  # the SFT success band a shift severity is chosen in (issue 12)
 DEFAULT_S_PER_EPISODE = 4.5  # 2 workers, before this process has measured its own
 DEFAULT_S_PER_STEP = 0.08
