@@ -36,11 +36,14 @@ class ChunkHead(nn.Module):
     """Base of the action heads: the sizes every head checks, and the optional proprio conditioning.
 
     Subclasses call :meth:`_set_sizes` first in ``__init__``, create ``self.proprio_proj`` (a ``Linear`` from
-    ``proprio_dim``, or None when ``proprio_dim`` is 0) where their parameter order puts it, and add the
-    projection to their hidden states with :meth:`_add_proprio`.
+    ``proprio_dim``, or None when ``proprio_dim`` is 0) where their parameter order puts it, end with
+    :meth:`_set_trunk` (the residual blocks and the output layer every head shares), and add the projection to
+    their hidden states with :meth:`_add_proprio`.
     """
 
     proprio_proj: nn.Module | None
+    blocks: nn.Sequential
+    out: nn.Sequential
 
     def _set_sizes(self, hidden_size: int, chunk_len: int, action_dim: int, proprio_dim: int) -> None:
         """Check and keep the sizes (positive ints; ``proprio_dim >= 0``), naming the argument on error."""
@@ -50,6 +53,11 @@ class ChunkHead(nn.Module):
         if proprio_dim < 0:
             raise ValueError(f"proprio_dim: expected >= 0, got {proprio_dim!r}")
         self.proprio_dim = proprio_dim
+
+    def _set_trunk(self, mlp_dim: int, num_blocks: int) -> None:
+        """``num_blocks`` residual MLP blocks of width ``mlp_dim``, then LayerNorm + Linear to ``action_dim``."""
+        self.blocks = nn.Sequential(*[ResidualMLPBlock(mlp_dim, mlp_dim) for _ in range(num_blocks)])
+        self.out = nn.Sequential(nn.LayerNorm(mlp_dim), nn.Linear(mlp_dim, self.action_dim))
 
     def _add_proprio(self, h: Tensor, proprio: Tensor | None) -> Tensor:
         """``h`` (B, T, D) plus the projected proprio (B, P), broadcast over the T steps; ``h`` without proprio."""

@@ -13,7 +13,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from lightning_vrob.heads._common import ChunkHead, ResidualMLPBlock, check_positive, check_queries
+from lightning_vrob.heads._common import ChunkHead, check_positive, check_queries
 
 
 def time_embedding(t: Tensor, dim: int, max_period: float = 100.0) -> Tensor:
@@ -71,8 +71,7 @@ class FlowMatchingHead(ChunkHead):
         self.act_in = nn.Linear(action_dim, mlp_dim)
         self.time_in = nn.Linear(mlp_dim, mlp_dim)
         self.proprio_proj = nn.Linear(proprio_dim, mlp_dim) if proprio_dim else None
-        self.blocks = nn.Sequential(*[ResidualMLPBlock(mlp_dim, mlp_dim) for _ in range(num_blocks)])
-        self.out = nn.Sequential(nn.LayerNorm(mlp_dim), nn.Linear(mlp_dim, action_dim))
+        self._set_trunk(mlp_dim, num_blocks)
         self._mlp_dim = mlp_dim
 
     def velocity(self, hidden: Tensor, x_t: Tensor, t: Tensor, proprio: Tensor | None = None) -> Tensor:

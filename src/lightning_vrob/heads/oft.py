@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
-from lightning_vrob.heads._common import ChunkHead, ResidualMLPBlock, check_queries
+from lightning_vrob.heads._common import ChunkHead, check_queries
 
 
 class OFTHead(ChunkHead):
@@ -42,8 +42,7 @@ class OFTHead(ChunkHead):
         self._set_sizes(hidden_size, chunk_len, action_dim, proprio_dim)
         self.proprio_proj = nn.Linear(proprio_dim, hidden_size) if proprio_dim else None
         self.inp = nn.Linear(hidden_size, mlp_dim)
-        self.blocks = nn.Sequential(*[ResidualMLPBlock(mlp_dim, mlp_dim) for _ in range(num_blocks)])
-        self.out = nn.Sequential(nn.LayerNorm(mlp_dim), nn.Linear(mlp_dim, action_dim))
+        self._set_trunk(mlp_dim, num_blocks)
 
     def forward(self, hidden: Tensor, proprio: Tensor | None = None) -> Tensor:
         check_queries(hidden, self.chunk_len, self.hidden_size)
