@@ -161,6 +161,16 @@ def test_subset_probe_and_pickle(suite: Path) -> None:
         ds.probe_indices(10_000)
 
 
+def test_data_reexports_the_public_names_of_its_sources() -> None:
+    # data.sources owns the list; lightning_vrob.data re-exports each of its names (the same objects)
+    import lightning_vrob.data as data
+    from lightning_vrob.data import sources
+
+    assert set(sources.__all__) <= set(data.__all__)
+    assert all(getattr(data, name) is getattr(sources, name) for name in sources.__all__)
+    assert {"index_colour", "task_instruction", "write_synthetic_libero_hdf5"} <= set(data.__all__)  # lazy ones too
+
+
 def test_instruction_from_filename_follows_libero() -> None:
     assert instruction_from_filename("KITCHEN_SCENE3_turn_on_the_stove_demo.hdf5") == "turn on the stove"
     assert instruction_from_filename("LIVING_ROOM_SCENE10_put_the_bowl_demo.hdf5") == "put the bowl"

@@ -2,7 +2,8 @@
 
 - :class:`MultiViewChunkDataset`: one item per timestep (two upright views, instruction, normalised action
   chunk, proprio) over HDF5 files and LeRobot v3.0/v2.x datasets.
-- :mod:`~lightning_vrob.data.sources`: episode sources (:class:`HDF5Source`, :class:`LeRobotSource`, ``open_sources``).
+- :mod:`~lightning_vrob.data.sources`: episode sources (:class:`HDF5Source`, :class:`LeRobotSource`, ``open_sources``);
+  its public names (``sources.__all__``) are re-exported here.
 - :class:`MultiViewDataModule`: episode-level train/val split, loaders, statistics in checkpoints.
 - :func:`random_shift`: the per-view random-shift augmentation (``MultiViewDataModule(random_shift=4)``).
 - :class:`ResumableShuffleSampler`: training order from ``(seed, epoch)``, exact mid-epoch resume.
@@ -12,28 +13,12 @@
 
 from typing import Any
 
+from lightning_vrob.data import sources
 from lightning_vrob.data.augment import random_shift
 from lightning_vrob.data.datamodule import MultiViewDataModule, NotSetUpError, collate_batch, split_episodes
 from lightning_vrob.data.dataset import MultiViewChunkDataset
 from lightning_vrob.data.sampling import ResumableDataLoader, ResumableShuffleSampler
-from lightning_vrob.data.sources import (
-    LEROBOT_LAYOUTS,
-    LEROBOT_PROPRIO_KEYS,
-    LEROBOT_VIEW_KEYS,
-    LIBERO_PROPRIO_KEYS,
-    LIBERO_VIEW_KEYS,
-    DataFormatError,
-    EpisodeInfo,
-    EpisodeSource,
-    HDF5Source,
-    LeRobotLayout,
-    LeRobotSource,
-    MissingKeyError,
-    VideoFrameReader,
-    instruction_from_filename,
-    libero_instruction,
-    open_sources,
-)
+from lightning_vrob.data.sources import *  # noqa: F403 -- the episode sources' public names, listed once, in sources
 from lightning_vrob.data.stats import NORM_MODES, ActionStats, NormMode
 
 _SYNTHETIC = (
@@ -55,36 +40,17 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
-    "LEROBOT_LAYOUTS",
-    "LEROBOT_PROPRIO_KEYS",
-    "LEROBOT_VIEW_KEYS",
-    "LIBERO_PROPRIO_KEYS",
-    "LIBERO_VIEW_KEYS",
     "NORM_MODES",
     "ActionStats",
-    "DataFormatError",
-    "EpisodeInfo",
-    "EpisodeSource",
-    "HDF5Source",
-    "LeRobotLayout",
-    "LeRobotSource",
-    "MissingKeyError",
     "MultiViewChunkDataset",
     "MultiViewDataModule",
     "NormMode",
     "NotSetUpError",
     "ResumableDataLoader",
     "ResumableShuffleSampler",
-    "VideoFrameReader",
     "collate_batch",
-    "index_colour",
-    "instruction_from_filename",
-    "libero_instruction",
-    "open_sources",
     "random_shift",
     "split_episodes",
-    "task_instruction",
-    "write_synthetic_lerobot_v3",
-    "write_synthetic_libero_hdf5",
-    "write_synthetic_libero_suite",
+    *_SYNTHETIC,
 ]
+__all__ += sources.__all__
