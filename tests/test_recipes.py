@@ -190,6 +190,31 @@ def test_dry_run_names_a_bad_option(capsys, option, value, message):
     assert exc.value.code != 0 and message in str(exc.value.code)
 
 
+def test_recipe_config_bundles_the_groups_run_takes(tmp_path):
+    # RecipeConfig is the one list of the seven groups: run's parameters (collapse_study calls run(**groups)) and
+    # config.json's keys follow it
+    import inspect
+
+    from lightning_vrob.recipe import DataConfig, RecipeConfig, TrainConfig, run
+    from lightning_vrob.recipe.build import RecipeConfigError, validate_config
+
+    groups = [f.name for f in dataclasses.fields(RecipeConfig)]
+    assert groups == ["data", "model", "train", "at", "swap", "probe", "rollout"]
+    assert [p for p in inspect.signature(run).parameters if p != "dry_run"] == groups
+    assert list(dataclasses.asdict(RecipeConfig())) == groups
+    assert validate_config(RecipeConfig(data=DataConfig(source="synthetic"))) == []
+    # checked group by group, the first bad option named: data before train
+    bad = RecipeConfig(data=DataConfig(source="synthetic", batch_size=0), train=TrainConfig(loggers=[]))
+    with pytest.raises(RecipeConfigError, match=r"--data\.batch_size: expected an int >= 1, got 0"):
+        validate_config(bad)
+    missing = str(tmp_path / "sft.ckpt")
+    later = RecipeConfig(data=DataConfig(source="synthetic"), train=TrainConfig(init_from=missing))
+    (warning,) = validate_config(later, dry_run=True)  # a dry run says it; a real run refuses
+    assert warning.startswith("--train.init_from: checkpoint")
+    with pytest.raises(RecipeConfigError, match=r"--train\.init_from: checkpoint .* does not exist"):
+        validate_config(later)
+
+
 # Arguments the recipe derives itself instead of exposing: schedule windows/seeds (from train.seed and the
 # AT/Swap composition), the probe's data (the datamodule), the plan and the runner (from the rollout group).
 # `name` (a per-instance metric prefix) matters only with several instances of one callback: a Trainer built by

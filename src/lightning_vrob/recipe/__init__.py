@@ -10,6 +10,7 @@ every object, before any demo generation, file or training, and returns what wou
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -24,7 +25,6 @@ from lightning_vrob.recipe.build import (
     build_callbacks,
     build_datamodule,
     build_loggers,
-    config_dict,
     heldout_init_states,
     load_init_weights,
     make_data,
@@ -38,6 +38,7 @@ from lightning_vrob.recipe.config import (
     FastATConfig,
     ModelConfig,
     ProbeConfig,
+    RecipeConfig,
     RolloutConfig,
     TrainConfig,
     ViewSwapConfig,
@@ -48,6 +49,7 @@ __all__ = [
     "FastATConfig",
     "ModelConfig",
     "ProbeConfig",
+    "RecipeConfig",
     "RecipeConfigError",
     "RolloutConfig",
     "TrainConfig",
@@ -140,11 +142,12 @@ def run(
     from lightning_vrob.module import MultiViewVLAModule
 
     t0 = time.perf_counter()
-    warnings = validate_config(data, model, train, at, swap, probe, rollout, dry_run=dry_run)
+    groups = RecipeConfig(data, model, train, at, swap, probe, rollout)
+    warnings = validate_config(groups, dry_run=dry_run)
     L.seed_everything(train.seed, workers=True, verbose=not dry_run)
     run_dir = resolve_path(train.output_dir) / train.run_name
     plan = plan_data(data, rollout, train.seed)
-    config = config_dict(data=data, model=model, train=train, at=at, swap=swap, probe=probe, rollout=rollout)
+    config = dataclasses.asdict(groups)  # {group: {field: value}}, what config.json holds
 
     if dry_run:
         dm = build_datamodule(plan.paths or [Path(j["out_dir"]) for j in plan.generate], data, model, train.seed)

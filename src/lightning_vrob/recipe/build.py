@@ -24,6 +24,7 @@ from lightning_vrob.recipe.config import (
     FastATConfig,
     ModelConfig,
     ProbeConfig,
+    RecipeConfig,
     RolloutConfig,
     TrainConfig,
     ViewSwapConfig,
@@ -62,27 +63,7 @@ def _check_ids(option: str, ids: Sequence[int] | None, upper: int) -> None:
         raise _fail(option, f"expected a non-empty list of ints in [0, {upper}), got {ids!r}")
 
 
-def validate_config(
-    data: DataConfig,
-    model: ModelConfig,
-    train: TrainConfig,
-    at: FastATConfig,
-    swap: ViewSwapConfig,
-    probe: ProbeConfig,
-    rollout: RolloutConfig,
-    *,
-    dry_run: bool = False,
-) -> list[str]:
-    """Check every option that can be checked without building anything.
-
-    Returns:
-        Warnings: in a dry run, an ``init_from`` checkpoint that does not exist *yet* (its SFT preset has not
-        run) is reported here instead of raising.
-
-    Raises:
-        RecipeConfigError: naming the first bad option (``--group.field``) and its value.
-    """
-    warnings: list[str] = []
+def _check_data(data: DataConfig) -> None:
     src = data.source
     if src not in ("generate", "synthetic") and not resolve_path(src).exists():
         raise _fail("data.source", f"{src!r} is neither 'generate'/'synthetic' nor an existing path")
@@ -99,6 +80,10 @@ def validate_config(
     for name, v in (("data.episodes_per_task", data.episodes_per_task), ("data.batch_size", data.batch_size)):
         if v < 1:
             raise _fail(name, f"expected an int >= 1, got {v!r}")
+
+
+def _check_train(train: TrainConfig, dry_run: bool) -> list[str]:
+    warnings: list[str] = []
     bad = [x for x in train.loggers if x not in LOGGERS]
     if bad or not train.loggers:
         raise _fail("train.loggers", f"expected a non-empty list from {list(LOGGERS)}, got {train.loggers!r}")
@@ -116,30 +101,52 @@ def validate_config(
         warnings.append(str(err))
     if train.ckpt_path not in (None, "last") and not resolve_path(train.ckpt_path).is_file():
         raise _fail("train.ckpt_path", f"checkpoint {train.ckpt_path!r} does not exist (or give 'last')")
-    if probe.alarm_action == "swap" and probe.alarm and not swap.enabled:
+    return warnings
+
+
+def _check_rollout(rollout: RolloutConfig, chunk_len: int) -> None:
+    _check_suites("rollout.suites", rollout.suites)
+    _check_ids("rollout.tasks", rollout.tasks, 10)
+    _check_ids("rollout.init_states", rollout.init_states, NUM_BENCHMARK_INIT_STATES)
+    for opt, conds in (
+        ("rollout.conditions", rollout.conditions),
+        ("rollout.final_conditions", rollout.final_conditions),
+    ):
+        for c in conds:
+            try:
+                parse_condition(c)
+            except ValueError as err:
+                raise _fail(opt, str(err)) from None
+    if not rollout.conditions:
+        raise _fail("rollout.conditions", "expected at least one condition")
+    dup = set(rollout.conditions) & set(rollout.final_conditions)
+    if dup:
+        raise _fail("rollout.final_conditions", f"{sorted(dup)} are already in rollout.conditions")
+    if not 1 <= rollout.action_horizon <= chunk_len:
+        raise _fail("rollout.action_horizon", f"expected 1..model.chunk_len={chunk_len}, got {rollout.action_horizon}")
+
+
+def validate_config(config: RecipeConfig, *, dry_run: bool = False) -> list[str]:
+    """Check every option that can be checked without building anything, group by group.
+
+    Args:
+        config: the seven configuration groups.
+        dry_run: report a missing ``train.init_from`` checkpoint as a warning instead of raising.
+
+    Returns:
+        Warnings: in a dry run, an ``init_from`` checkpoint that does not exist *yet* (its SFT preset has not
+        run) is reported here instead of raising.
+
+    Raises:
+        RecipeConfigError: naming the first bad option (``--group.field``) and its value.
+    """
+    _check_data(config.data)
+    warnings = _check_train(config.train, dry_run)
+    probe = config.probe
+    if probe.alarm_action == "swap" and probe.alarm and not config.swap.enabled:
         raise _fail("probe.alarm_action", "'swap' raises the View Swap probability: enable --swap.enabled true")
-    if rollout.enabled:
-        _check_suites("rollout.suites", rollout.suites)
-        _check_ids("rollout.tasks", rollout.tasks, 10)
-        _check_ids("rollout.init_states", rollout.init_states, NUM_BENCHMARK_INIT_STATES)
-        for opt, conds in (
-            ("rollout.conditions", rollout.conditions),
-            ("rollout.final_conditions", rollout.final_conditions),
-        ):
-            for c in conds:
-                try:
-                    parse_condition(c)
-                except ValueError as err:
-                    raise _fail(opt, str(err)) from None
-        if not rollout.conditions:
-            raise _fail("rollout.conditions", "expected at least one condition")
-        dup = set(rollout.conditions) & set(rollout.final_conditions)
-        if dup:
-            raise _fail("rollout.final_conditions", f"{sorted(dup)} are already in rollout.conditions")
-        if not 1 <= rollout.action_horizon <= model.chunk_len:
-            raise _fail(
-                "rollout.action_horizon", f"expected 1..model.chunk_len={model.chunk_len}, got {rollout.action_horizon}"
-            )
+    if config.rollout.enabled:
+        _check_rollout(config.rollout, config.model.chunk_len)
     return warnings
 
 
@@ -462,8 +469,3 @@ def load_init_weights(module: Any, path: str) -> None:
             f"train.init_from: checkpoint does not match the model: missing {missing[:5]}, unexpected {unexpected[:5]}"
         )
     module.action_stats = ckpt.get("vrob_action_stats", module.action_stats)
-
-
-def config_dict(**groups: Any) -> dict[str, Any]:
-    """The resolved configuration as plain data (what ``config.json`` holds)."""
-    return {k: dataclasses.asdict(v) for k, v in groups.items()}

@@ -335,5 +335,25 @@ class RolloutConfig:
     reset: Literal["hard", "soft"] | None = None
 
 
+@dataclass
+class RecipeConfig:
+    """The seven groups of one run, in the order :func:`~lightning_vrob.recipe.run` takes them.
+
+    ``dataclasses.asdict`` of it is the run's ``config.json`` (``{group: {field: value}}``).
+
+    Example:
+        >>> RecipeConfig(train=TrainConfig(run_name="demo")).train.run_name
+        'demo'
+    """
+
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    at: FastATConfig = field(default_factory=FastATConfig)
+    swap: ViewSwapConfig = field(default_factory=ViewSwapConfig)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
+    rollout: RolloutConfig = field(default_factory=RolloutConfig)
+
+
 NUM_BENCHMARK_INIT_STATES = 50
 """Init states per LIBERO task (``benchmark.get_task_init_states``)."""
