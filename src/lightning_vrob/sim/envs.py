@@ -581,7 +581,7 @@ _ROBOSUITE_INSTRUCTIONS = {
 }
 
 
-def make_libero_env(
+def make_env(
     suite: str,
     task_id: int,
     *,
@@ -592,10 +592,13 @@ def make_libero_env(
     render: bool = True,
     hard_reset: bool = False,
 ) -> SimEnv:
-    """Build the adapter for one LIBERO task (3.5-6 s, ~13 s with a cold file cache).
+    """Build the adapter for a task of a LIBERO suite or of a suite added with :func:`register_suite`.
+
+    A LIBERO task takes 3.5-6 s to build (~13 s with a cold file cache).
 
     Args:
-        suite: ``libero_spatial``, ``libero_object``, ``libero_goal``, ``libero_10`` or ``libero_90``.
+        suite: ``libero_spatial``, ``libero_object``, ``libero_goal``, ``libero_10``, ``libero_90`` or a registered
+            suite (built by its factory).
         task_id: task index in the suite.
         image_size: rendered frame size.
         cameras: view -> camera (default third=agentview, wrist=robot0_eye_in_hand).
@@ -605,9 +608,26 @@ def make_libero_env(
         hard_reset: rebuild the env at every reset like LIBERO's default (see :class:`SimEnv`).
 
     Raises:
-        ValueError: unknown suite or task id.
+        ValueError: unknown suite or task id, or ``hard_reset`` not a bool.
         ModuleNotFoundError: the ``sim`` extra is not installed.
     """
+    hard_reset = _check_flag(hard_reset, "hard_reset")
+    factory = suite_factory(suite, task_id) if isinstance(suite, str) else None
+    if factory is not None:
+        env = factory(
+            int(task_id),
+            image_size=image_size,
+            cameras=cameras,
+            fast_render=fast_render,
+            wait_steps=wait_steps,
+            render=render,
+        )
+        env.hard_reset = hard_reset  # SimEnv rebuilds through its own build callable: no factory support needed
+        return env
+    if not isinstance(suite, str) or not suite.startswith("libero"):
+        raise ValueError(
+            f"suite: expected a LIBERO suite {LIBERO_SUITES} or a registered one {registered_suites()}, got {suite!r}"
+        )
     info = libero_task_info(suite, task_id)
     init_states = libero_init_states(suite, task_id)
 
@@ -642,45 +662,5 @@ def make_libero_env(
     )
 
 
-def make_env(
-    suite: str,
-    task_id: int,
-    *,
-    image_size: int = 128,
-    cameras: Mapping[str, str] | None = None,
-    fast_render: bool = True,
-    wait_steps: int = NUM_WAIT_STEPS,
-    render: bool = True,
-    hard_reset: bool = False,
-) -> SimEnv:
-    """Build the adapter for a task of a LIBERO suite or a suite added with :func:`register_suite`.
-
-    See :func:`make_libero_env` for the arguments.
-    """
-    hard_reset = _check_flag(hard_reset, "hard_reset")
-    factory = suite_factory(suite, task_id) if isinstance(suite, str) else None
-    if factory is not None:
-        env = factory(
-            int(task_id),
-            image_size=image_size,
-            cameras=cameras,
-            fast_render=fast_render,
-            wait_steps=wait_steps,
-            render=render,
-        )
-        env.hard_reset = hard_reset  # SimEnv rebuilds through its own build callable: no factory support needed
-        return env
-    if not isinstance(suite, str) or not suite.startswith("libero"):
-        raise ValueError(
-            f"suite: expected a LIBERO suite {LIBERO_SUITES} or a registered one {registered_suites()}, got {suite!r}"
-        )
-    return make_libero_env(
-        suite,
-        task_id,
-        image_size=image_size,
-        cameras=cameras,
-        fast_render=fast_render,
-        wait_steps=wait_steps,
-        render=render,
-        hard_reset=hard_reset,
-    )
+make_libero_env = make_env
+"""The name :func:`make_env` had before :func:`register_suite` existed (LIBERO tasks are built the same way)."""
