@@ -163,6 +163,7 @@ class Protocol:
         d = dataclasses.asdict(self)
         d["out"] = str(self.out)
         d["preset"] = str(PRESET.relative_to(REPO))
+        d["preset_config"] = yaml.safe_load(PRESET.read_text())  # results are tied to this exact configuration
         d["suite"] = SUITE
         d["episodes_per_condition"] = len(self.tasks) * len(self.init_states)
         d["checkpoint_conditions"] = list(CHECKPOINT_CONDITIONS)
@@ -543,6 +544,25 @@ def _write_json(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+def check_same_preset(p: Protocol) -> None:
+    """Refuse to resume a study whose recorded preset differs from the current one (its runs would mix configs)."""
+    path = p.out / "summary.json"
+    if not path.is_file():
+        return
+    recorded = json.loads(path.read_text()).get("protocol", {}).get("preset_config")
+    current = yaml.safe_load(PRESET.read_text())
+    if recorded is not None and recorded != current:
+        changed = sorted(
+            f"{g}.{k}" for g in set(recorded) | set(current)
+            for k in set(recorded.get(g, {})) | set(current.get(g, {}))
+            if recorded.get(g, {}).get(k) != current.get(g, {}).get(k)
+        )  # fmt: skip
+        raise SystemExit(
+            f"--out {p.out}: this study ran on another {PRESET.name} (changed: {', '.join(changed)}); "
+            "use a new --out or restore the preset"
+        )
+
+
 # ------------------------------------------------------------------------------------------------ main
 def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -593,6 +613,7 @@ def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | N
         if unknown:
             raise SystemExit(f"--only: unknown run keys {unknown}; the runs are {[r.key for r in runs]}")
         runs = [r for r in runs if r.key in a.only]
+    check_same_preset(p)
     jobs = plan(p, runs)
     clock = Clock()
     if a.report:

@@ -168,3 +168,13 @@ def test_episodes_without_an_outcome_are_run_again(study, tmp_path):
     rows = [{**base, "init_state": 30, "error": ""}, {**base, "init_state": 31, "error": "worker died"}]
     path.write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"suite": "libero_sp')  # + a torn last line
     assert study.done_keys(path) == {"libero_spatial/0/30/clean/-/0"}
+
+
+def test_a_study_refuses_to_resume_on_a_changed_preset(study, tmp_path):
+    p = study.Protocol(out=tmp_path)
+    study.check_same_preset(p)  # nothing recorded yet
+    described = p.describe()
+    described["preset_config"]["data"]["episodes_per_task"] = -1
+    (tmp_path / "summary.json").write_text(json.dumps({"protocol": described}))
+    with pytest.raises(SystemExit, match="changed: data.episodes_per_task"):
+        study.main(["--out", str(tmp_path), "--plan"])
