@@ -45,6 +45,7 @@ import os
 import shutil
 import sys
 import time
+import typing
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -173,15 +174,7 @@ class Protocol:
 
 def recipe_configs(run_: Run, p: Protocol) -> dict[str, Any]:
     """The recipe's configuration groups for one run (the preset with the run's AT / Swap and the study's steps)."""
-    from lightning_vrob.recipe import (
-        DataConfig,
-        FastATConfig,
-        ModelConfig,
-        ProbeConfig,
-        RolloutConfig,
-        TrainConfig,
-        ViewSwapConfig,
-    )
+    from lightning_vrob.recipe import RecipeConfig
 
     cfg = yaml.safe_load(PRESET.read_text())
     g = {k: dict(cfg.get(k, {})) for k in ("data", "model", "train", "probe", "rollout")}
@@ -196,11 +189,8 @@ def recipe_configs(run_: Run, p: Protocol) -> dict[str, Any]:
     g["at"], g["swap"] = dict(run_.at), dict(run_.swap)
     if run_.parent is not None:
         g["train"].update(init_from=str(checkpoint(run_.parent, p, p.sft_steps)), max_steps=p.steps - p.sft_steps)
-    classes = dict(
-        data=DataConfig, model=ModelConfig, train=TrainConfig, at=FastATConfig, swap=ViewSwapConfig,
-        probe=ProbeConfig, rollout=RolloutConfig,
-    )  # fmt: skip
-    return {k: cls(**g.get(k, {})) for k, cls in classes.items()}
+    group_classes = typing.get_type_hints(RecipeConfig)  # data -> DataConfig, ... (the recipe's own groups)
+    return {k: cls(**g.get(k, {})) for k, cls in group_classes.items()}
 
 
 def offset(run_: Run, p: Protocol) -> int:
