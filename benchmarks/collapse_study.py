@@ -450,8 +450,11 @@ def execute(job: Job, p: Protocol, clock: Clock) -> None:
             todo = [(a, s) for a in SHIFT_AXES for s in sweep_todo(p, a)]
             if not todo:
                 break
+            before = sweep_rates(p)
             specs = [sp for a, sev in todo for sp in episode_specs(p, [a], p.sweep_init_states, {a: sev})]
             rollout(p, job.run, job.step, specs, sweep_file(p), clock, job.label)
+            if sweep_rates(p) == before:  # every episode of the round ended with an error: do not spin
+                raise RuntimeError(f"sweep: a round completed no episode ({todo}); see the errors in {sweep_file(p)}")
         print(f"[sweep] chosen severities: {freeze_severities(p)}", flush=True)
     elif job.kind == "final":  # blur of each view and the shift axes at the sweep's severities
         specs = episode_specs(p, job.conditions, p.init_states, severities(p))

@@ -178,3 +178,10 @@ def test_a_study_refuses_to_resume_on_a_changed_preset(study, tmp_path):
     (tmp_path / "summary.json").write_text(json.dumps({"protocol": described}))
     with pytest.raises(SystemExit, match="changed: data.episodes_per_task"):
         study.main(["--out", str(tmp_path), "--plan"])
+
+
+def test_a_sweep_round_that_completes_nothing_stops(study, tmp_path, monkeypatch):
+    p = study.Protocol(out=tmp_path, tasks=(0,), sweep_init_states=(30,))
+    monkeypatch.setattr(study, "rollout", lambda *a, **k: None)  # a round whose every episode crashed
+    with pytest.raises(RuntimeError, match="sweep: a round completed no episode"):
+        study.execute(study.Job("sweep", study.Run("sft", 0), p.steps, "sweep", study.SHIFT_AXES), p, study.Clock())
