@@ -1,19 +1,22 @@
-# The README's main command: on the CPU testbed (cpu_policy.yaml: libero_spatial tasks 0-3, 12 scripted demos per
-# task, small CNN policy at 64 px), train plain SFT for 4,500 steps and watch its reliance on each camera
-# checkpoint by checkpoint: closed-loop success on HELD-OUT episodes (init states 30-33 of each task, never a
-# demo's start: 16 episodes per condition) under clean and both black-outs at steps 1,500 / 3,000 / 4,500,
+# The README's main command: on the CPU testbed (cpu_policy.yaml: libero_spatial tasks 0-3, 24 scripted demos per
+# task, 8 px per-view random shift, small CNN policy at 64 px), train plain SFT for 4,500 steps and watch its reliance
+# on each camera checkpoint by checkpoint: closed-loop success on HELD-OUT episodes (init states 30-33 of each task,
+# never a demo's start: 16 episodes per condition) under clean and both black-outs at steps 1,500 / 3,000 / 4,500,
 # blur of each view at the last one, and the offline probe at every validation (and at step 0).
-# ~17 min on an idle 2-core machine with a warm demo cache; the first run generates the 48 demos first.
+# Same data, model and augmentation as cpu_policy.yaml; 4,500 steps instead of 5,000 and 16 instead of 40 episodes
+# per condition so that three evaluated checkpoints fit one sitting (timed in the README). The first run generates
+# the 96 demos first.
 data:
   source: generate
   suites: [libero_spatial]
   tasks: [0, 1, 2, 3]
-  episodes_per_task: 12
+  episodes_per_task: 24
   frame_size: 128
   batch_size: 32
   num_workers: 0
   val_fraction: 0.05
   cache_in_memory: true
+  random_shift: 8
 model:
   backbone: cnn
   hidden_size: 64
