@@ -32,6 +32,7 @@ from lightning.pytorch.utilities.types import OptimizerLRScheduler
 from torch import Tensor, nn
 from typing_extensions import override
 
+from lightning_vrob.backbones.lora import PAPER_TARGETS, LoraSpec
 from lightning_vrob.batch import VIEW_NAMES, validate_batch, validate_views
 from lightning_vrob.heads import build_head
 
@@ -72,12 +73,7 @@ def build_backbone(
     *,
     num_queries: int,
     image_size: int,
-    lora: bool,
-    lora_r: int,
-    lora_alpha: int,
-    lora_dropout: float,
-    lora_targets: list[str] | None,
-    lora_linear_attn: bool,
+    lora: LoraSpec | None,
     hidden_size: int | None = None,
 ) -> tuple[nn.Module, list[str]]:
     """Build a backbone by name and apply LoRA where it is a transformers VLM.
@@ -88,6 +84,9 @@ def build_backbone(
             MobileNetV2 pair, :class:`~lightning_vrob.backbones.mobilenet.MobileNetBackbone`), another name given
             to :func:`~lightning_vrob.backbones.register_backbone`, or a local path / hub id of a Qwen3.5, Qwen3-VL
             or PaliGemma checkpoint.
+        num_queries, image_size: the backbone's action queries and internal input size.
+        lora: the LoRA to put on a transformers VLM (None: none); registered backbones take no LoRA.
+        hidden_size: width of a registered backbone (None: 128); a VLM has its own.
 
     Returns:
         The backbone and the names of the modules LoRA wrapped (empty without LoRA).
@@ -105,19 +104,7 @@ def build_backbone(
         from lightning_vrob.backbones.hf_vlm import HFVLMBackbone
 
         backbone = HFVLMBackbone.from_pretrained(name, image_size=image_size, num_queries=num_queries)
-    matched: list[str] = []
-    if lora:
-        from lightning_vrob.backbones.lora import PAPER_TARGETS, apply_lora
-
-        matched = apply_lora(
-            backbone,
-            r=lora_r,
-            alpha=lora_alpha,
-            dropout=lora_dropout,
-            target_names=tuple(lora_targets) if lora_targets else PAPER_TARGETS,
-            include_linear_attn=lora_linear_attn,
-        )
-    return backbone, matched
+    return backbone, ([] if lora is None else lora.apply(backbone))
 
 
 class MultiViewVLAModule(L.LightningModule):
@@ -205,16 +192,18 @@ class MultiViewVLAModule(L.LightningModule):
         if backbone_module is not None:
             self.backbone, self.lora_modules = backbone_module, []
         else:
+            spec = LoraSpec(
+                r=lora_r,
+                alpha=lora_alpha,
+                dropout=lora_dropout,
+                target_names=tuple(lora_targets) if lora_targets else PAPER_TARGETS,
+                include_linear_attn=lora_linear_attn,
+            )
             self.backbone, self.lora_modules = build_backbone(
                 backbone,
                 num_queries=chunk_len,
                 image_size=image_size,
-                lora=lora,
-                lora_r=lora_r,
-                lora_alpha=lora_alpha,
-                lora_dropout=lora_dropout,
-                lora_targets=lora_targets,
-                lora_linear_attn=lora_linear_attn,
+                lora=spec if lora else None,
                 hidden_size=hidden_size,
             )
         self.head = build_head(

@@ -10,8 +10,10 @@ and ``out_proj``.
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 from torch import nn
 
@@ -140,10 +142,37 @@ def apply_lora(
     return sorted(prefix + n for n, _ in matched)
 
 
+@dataclass(frozen=True)
+class LoraSpec:
+    """The LoRA to put on a transformers backbone: the options of :func:`apply_lora` as one value (paper defaults).
+
+    :class:`~lightning_vrob.module.MultiViewVLAModule` keeps them as flat hyper-parameters (``lora_r``,
+    ``lora_alpha``, ... so that LightningCLI and the YAML presets say ``model.lora_r``), builds one spec from them
+    and hands it to :func:`~lightning_vrob.module.build_backbone`. The fields are named after the arguments of
+    :func:`apply_lora`, which checks them when the spec is applied.
+
+    Example:
+        >>> spec = LoraSpec(r=8, alpha=16)
+        >>> spec.target_names == PAPER_TARGETS, spec.include_linear_attn
+        (True, False)
+    """
+
+    r: int = 32
+    alpha: int = 64
+    dropout: float = 0.05
+    target_names: tuple[str, ...] = PAPER_TARGETS
+    include_linear_attn: bool = False
+
+    def apply(self, backbone: nn.Module) -> list[str]:
+        """:func:`apply_lora` with this spec; returns the adapted module names."""
+        return apply_lora(backbone, **dataclasses.asdict(self))
+
+
 __all__ = [
     "EXCLUDED_PARENTS",
     "LINEAR_ATTN_TARGETS",
     "PAPER_TARGETS",
+    "LoraSpec",
     "apply_lora",
     "count_trainable",
     "lora_target_regex",
