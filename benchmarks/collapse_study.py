@@ -251,12 +251,12 @@ def plan(p: Protocol, runs: Sequence[Run]) -> list[Job]:
             if r.parent is not None and r.parent.key not in {j.run.key for j in jobs if j.kind == "train"}:
                 jobs.append(Job("train", r.parent))
             jobs += [Job("train", r), Job("eval", r, last, "views", CHECKPOINT_CONDITIONS)]
+            if r.name == "sft":  # training-init success: cheap (the policy mostly succeeds there), so early
+                jobs.append(Job("seen", r, last, "seen", ("clean",)))
         for r in group:
             for s in earlier:
                 shared = r.parent is not None and s == p.sft_steps
                 jobs.append(Job("copy" if shared else "eval", r, s, "views", CHECKPOINT_CONDITIONS))
-            if r.name == "sft":
-                jobs.append(Job("seen", r, last, "seen", ("clean",)))
         for r in group:
             if not any(j.kind == "sweep" for j in jobs):  # the final shift axes need the SFT sweep's severities
                 jobs += [Job("train", Run("sft", 0)), Job("sweep", Run("sft", 0), last, "sweep", SHIFT_AXES)]
@@ -374,8 +374,24 @@ def freeze_severities(p: Protocol) -> dict[str, Any]:
 class Clock:
     """Measured costs of this process (seconds per training step and per episode), for the estimate."""
 
-    def __init__(self) -> None:
+    FIELDS = ("train_s", "train_steps", "eval_s", "episodes")
+
+    def __init__(self, measured: dict[str, float] | None = None) -> None:
+        """``measured``: the counters an earlier process wrote (``summary.json`` progress/clock), so a resumed
+        study projects its remaining time from this machine's rates from the first line on."""
         self.train_s = self.train_steps = self.eval_s = self.episodes = 0.0
+        for k in self.FIELDS:
+            setattr(self, k, float((measured or {}).get(k, 0.0)))
+
+    def state(self) -> dict[str, float]:
+        return {k: round(getattr(self, k), 3) for k in self.FIELDS}
+
+    @classmethod
+    def from_summary(cls, path: Path) -> Clock:
+        try:
+            return cls(json.loads(path.read_text()).get("progress", {}).get("clock"))
+        except (OSError, ValueError, AttributeError):
+            return cls()
 
     @property
     def s_per_step(self) -> float:
@@ -510,7 +526,12 @@ def report(p: Protocol, runs: Sequence[Run], progress: dict[str, Any] | None = N
         if offset(r, p) and not data.metrics.empty:  # the CSV log counts the run's own steps; report global ones
             data.metrics["step"] = data.metrics["step"] + offset(r, p)
         loaded.append(data)
-    summary: dict[str, Any] = {"protocol": p.describe(), "progress": progress or {}, "sweep": {}}
+    if progress is None:  # --report: keep what the last working process recorded (its clock included)
+        try:
+            progress = json.loads((p.out / "summary.json").read_text()).get("progress", {})
+        except (OSError, ValueError, AttributeError):
+            progress = {}
+    summary: dict[str, Any] = {"protocol": p.describe(), "progress": progress, "sweep": {}}
     for axis, by_sev in sweep_rates(p).items():
         summary["sweep"][axis] = {str(s): v for s, v in sorted(by_sev.items())}
     sev_path = p.out / "severity.json"
@@ -608,7 +629,7 @@ def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | N
         runs = [r for r in runs if r.key in a.only]
     check_same_preset(p)
     jobs = plan(p, runs)
-    clock = Clock()
+    clock = Clock.from_summary(p.out / "summary.json")
     if a.report:
         print(json.dumps(report(p, runs), indent=1, default=str)[:4000])
         return 0
@@ -636,13 +657,14 @@ def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | N
         elapsed = time.perf_counter() - t_start
         progress = {"last_job": job.label, "jobs_done": i + 1, "jobs": len(jobs), "elapsed_s": round(elapsed),
                     "left_s_estimate": round(left), "s_per_step": clock.s_per_step,
-                    "s_per_episode": clock.s_per_episode}  # fmt: skip
+                    "s_per_episode": clock.s_per_episode, "clock": clock.state()}  # fmt: skip
         report(p, runs, progress)
         print(f"[progress] {i + 1}/{len(jobs)} jobs ({job.label}); {elapsed / 60:.1f} min elapsed, ~{left / 60:.0f} min "
               f"left", flush=True)  # fmt: skip
         if a.max_jobs is not None and worked >= a.max_jobs:
             break
-    report(p, runs, {"finished": worked and i == len(jobs) - 1, "elapsed_s": round(time.perf_counter() - t_start)})
+    report(p, runs, {"finished": worked and i == len(jobs) - 1, "elapsed_s": round(time.perf_counter() - t_start),
+                     "clock": clock.state()})  # fmt: skip
     print(f"[done] {time.perf_counter() - t_start:.0f} s; report in {p.out / 'report'}", flush=True)
     return 0
 

@@ -83,9 +83,9 @@ def test_plan_finishes_the_main_comparison_first(study, tmp_path):
     p = study.Protocol(out=tmp_path, seeds=2)
     jobs = study.plan(p, study.all_runs(2))
     labels = [j.label for j in jobs]
-    assert labels[:6] == [
-        "train sft_s0", "eval sft_s0 @5000 views", "train direct_at_s0", "eval direct_at_s0 @5000 views",
-        "train sft_swap_s0", "eval sft_swap_s0 @5000 views",
+    assert labels[:7] == [
+        "train sft_s0", "eval sft_s0 @5000 views", "seen sft_s0 @5000 seen", "train direct_at_s0",
+        "eval direct_at_s0 @5000 views", "train sft_swap_s0", "eval sft_swap_s0 @5000 views",
     ]  # fmt: skip
     # the first SFT->X checkpoint is the SFT one: copied, not rolled out again
     assert "copy sft_swap_s0 @2000 views" in labels and "eval sft_swap_s0 @2000 views" not in labels
@@ -185,3 +185,15 @@ def test_a_sweep_round_that_completes_nothing_stops(study, tmp_path, monkeypatch
     monkeypatch.setattr(study, "rollout", lambda *a, **k: None)  # a round whose every episode crashed
     with pytest.raises(RuntimeError, match="sweep: a round completed no episode"):
         study.execute(study.Job("sweep", study.Run("sft", 0), p.steps, "sweep", study.SHIFT_AXES), p, study.Clock())
+
+
+def test_a_resumed_study_projects_from_the_rates_it_measured(study, tmp_path):
+    clock = study.Clock()
+    assert (clock.s_per_step, clock.s_per_episode) == (study.DEFAULT_S_PER_STEP, study.DEFAULT_S_PER_EPISODE)
+    clock.train_s, clock.train_steps, clock.eval_s, clock.episodes = 500.0, 1000, 1150.0, 100
+    (tmp_path / "summary.json").write_text(json.dumps({"progress": {"clock": clock.state()}}))
+    resumed = study.Clock.from_summary(tmp_path / "summary.json")
+    assert (resumed.s_per_step, resumed.s_per_episode) == (0.5, 11.5)
+    (tmp_path / "summary.json").write_text("{not json")
+    assert study.Clock.from_summary(tmp_path / "summary.json").s_per_step == study.DEFAULT_S_PER_STEP
+    assert study.Clock.from_summary(tmp_path / "missing.json").episodes == 0
