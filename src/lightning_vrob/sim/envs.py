@@ -612,16 +612,11 @@ def make_env(
         ModuleNotFoundError: the ``sim`` extra is not installed.
     """
     hard_reset = _check_flag(hard_reset, "hard_reset")
+    # what the frames look like, given to a registered suite's factory and to the LIBERO adapter alike
+    frames = {"image_size": image_size, "cameras": cameras, "fast_render": fast_render, "wait_steps": wait_steps}
     factory = suite_factory(suite, task_id) if isinstance(suite, str) else None
     if factory is not None:
-        env = factory(
-            int(task_id),
-            image_size=image_size,
-            cameras=cameras,
-            fast_render=fast_render,
-            wait_steps=wait_steps,
-            render=render,
-        )
+        env = factory(int(task_id), render=render, **frames)
         env.hard_reset = hard_reset  # SimEnv rebuilds through its own build callable: no factory support needed
         return env
     if not isinstance(suite, str) or not suite.startswith("libero"):
@@ -650,16 +645,7 @@ def make_env(
         wrapper.env._vrob_deferred_renderer = bool(render)
         return wrapper.env
 
-    return SimEnv(
-        build,
-        info,
-        init_states=init_states,
-        image_size=image_size,
-        cameras=cameras,
-        fast_render=fast_render,
-        wait_steps=wait_steps,
-        hard_reset=hard_reset,
-    )
+    return SimEnv(build, info, init_states=init_states, hard_reset=hard_reset, **frames)
 
 
 make_libero_env = make_env
