@@ -211,6 +211,21 @@ def test_at_plus_swap_split_over_1000_steps() -> None:
         at_plus_swap(exclusive="yes")  # type: ignore[arg-type]
 
 
+def test_at_plus_swap_takes_view_swap_arguments_by_their_own_names() -> None:
+    # swap_kwargs is the counterpart of **fast_at_kwargs: ViewSwapCallback's own names, which win over swap_views/...
+    at, swap = at_plus_swap(0.6, swap_views="third", swap_kwargs={"views": "wrist", "seed": 3, "name": "w"}, eps=EPS)
+    assert (swap.views, swap.seed, swap.metrics_prefix, swap.mode, swap.schedule.window) == (
+        "wrist",
+        3,
+        "train/swap/w",
+        "swap",
+        (0.6, 1.0),
+    )
+    assert at.schedule.window == (0.0, 0.6) and at.schedule.seed == swap.schedule.seed == 0
+    with pytest.raises(ValueError, match=r"swap_kwargs: \['prob', 'schedule_offset'\] set the schedule"):
+        at_plus_swap(swap_kwargs={"prob": 0.5, "schedule_offset": 0.1})
+
+
 def test_at_plus_swap_in_training() -> None:
     """Each optimiser step is either adversarial or swapped, as the schedule says (accumulation 2)."""
     rec = Recorder()

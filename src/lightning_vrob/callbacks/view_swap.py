@@ -23,6 +23,7 @@ views).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, Literal
 
 import lightning as L
@@ -191,6 +192,7 @@ def at_plus_swap(
     swap_views: Literal["both", "third", "wrist"] = "both",
     sample_prob: float = 1.0,
     swap_seed: int = 0,
+    swap_kwargs: Mapping[str, Any] | None = None,
     **fast_at_kwargs: Any,
 ) -> list[Callback]:
     """The paper's SFT->AT+Swap callbacks ``[at, swap]``: Fast-AT on ``at_prob`` of the steps, View Swap on the others.
@@ -211,10 +213,14 @@ def at_plus_swap(
         swap_views: views the swap may choose (``ViewSwapCallback(views=...)``).
         sample_prob: fraction of the samples of a swap step that are changed.
         swap_seed: seed of the swap draws.
+        swap_kwargs: arguments of :class:`ViewSwapCallback` under its own names (``mode``, ``views``,
+            ``sample_prob``, ``seed``, ``name``), the counterpart of ``**fast_at_kwargs``; a key given here takes
+            the place of the parameter above (``views`` of ``swap_views``, ``seed`` of ``swap_seed``).
         **fast_at_kwargs: forwarded to :class:`~lightning_vrob.callbacks.fast_at.FastATCallback` (``eps``, ...).
 
     Raises:
-        ValueError: a probability is out of range, or ``at_prob + swap_prob > 1`` with ``exclusive=True``.
+        ValueError: a probability is out of range, ``at_prob + swap_prob > 1`` with ``exclusive=True``, or
+            ``swap_kwargs`` sets the schedule (``prob``, ``schedule_seed``, ``schedule_offset``: this function's).
 
     Example:
         >>> at, swap = at_plus_swap(0.75)
@@ -233,14 +239,12 @@ def at_plus_swap(
             f"swap_prob: at_prob + swap_prob must be <= 1 with exclusive=True, got at_prob={at_prob}, "
             f"swap_prob={swap_prob}"
         )
+    swap_options = {"mode": mode, "views": swap_views, "sample_prob": sample_prob, "seed": swap_seed}
+    swap_options.update(swap_kwargs or {})
+    owned = sorted({"prob", "schedule_seed", "schedule_offset"} & set(swap_options))
+    if owned:
+        raise ValueError(f"swap_kwargs: {owned} set the schedule, which at_plus_swap composes; got {swap_kwargs!r}")
     at = FastATCallback(prob=at_prob, schedule_seed=schedule_seed, schedule_offset=0.0, **fast_at_kwargs)
-    swap = ViewSwapCallback(
-        prob=swap_prob,
-        mode=mode,
-        views=swap_views,
-        sample_prob=sample_prob,
-        seed=swap_seed,
-        schedule_seed=schedule_seed,
-        schedule_offset=at_prob if exclusive else 0.0,
-    )
+    offset = at_prob if exclusive else 0.0
+    swap = ViewSwapCallback(swap_prob, schedule_seed=schedule_seed, schedule_offset=offset, **swap_options)
     return [at, swap]

@@ -300,6 +300,7 @@ def build_callbacks(
 
     cbs: list[Callback] = []
     at_kwargs = callback_kwargs(at, "enabled", "prob")
+    swap_kwargs = callback_kwargs(swap, "enabled", "prob", "exclusive_with_at")
     if at.enabled and swap.enabled:
         # one owner of the AT/Swap composition rule (shared schedule seed, disjoint windows when exclusive)
         try:
@@ -308,17 +309,14 @@ def build_callbacks(
                 swap.prob,
                 exclusive=swap.exclusive_with_at,
                 schedule_seed=train.seed,
-                mode=swap.mode,
-                swap_views=swap.views,
-                sample_prob=swap.sample_prob,
-                swap_seed=swap.seed,
+                swap_kwargs=swap_kwargs,
                 **at_kwargs,
             )
         except ValueError as err:  # the windows do not fit: name the recipe option
             raise _fail("swap.prob", str(err)) from None
         cbs += [swap_cb, at_cb]  # swap edits the batch before the attack
     elif swap.enabled:
-        cbs.append(ViewSwapCallback(schedule_seed=train.seed, **callback_kwargs(swap, "enabled", "exclusive_with_at")))
+        cbs.append(ViewSwapCallback(prob=swap.prob, schedule_seed=train.seed, **swap_kwargs))
     elif at.enabled:
         cbs.append(FastATCallback(prob=at.prob, schedule_seed=train.seed, **at_kwargs))
     if probe.enabled:
