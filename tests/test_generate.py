@@ -38,6 +38,46 @@ def test_generation_plan_keeps_explicit_eval_states_out_of_the_demos(tmp_path):
     assert noisy.generate[0]["action_noise"] == 0.1 and "dart0.1" in str(noisy.generate[0]["out_dir"])
 
 
+def test_cli_options_are_generate_demos_arguments(monkeypatch, capsys):
+    # every option's dest names the generate_demos argument it sets; init-state specs become id lists
+    from lightning_vrob.data import generate
+
+    calls = []
+    monkeypatch.setattr(generate, "generate_demos", lambda *args, **kwargs: calls.append((args, kwargs)) or [])
+    argv = ["--out", "d", "--tasks", "0,2", "--no-progress", "--init-states", "0-3", "--exclude-init-states", "1"]
+    assert generate.main(argv) == 0
+    assert calls == [
+        (
+            (),
+            {
+                "suite": "libero_object",
+                "tasks": "0,2",
+                "episodes_per_task": 5,
+                "image_size": 128,
+                "out_dir": "d",
+                "max_attempts": None,
+                "workers": 1,
+                "seed": 0,
+                "compression": "lzf",
+                "retry_failed": False,
+                "show_progress": False,
+                "init_states": [0, 1, 2, 3],
+                "exclude_init_states": [1],
+                "action_noise": 0.0,
+            },
+        )
+    ]
+    generate.main(["--out", "d"])
+    assert (calls[-1][1]["init_states"], calls[-1][1]["exclude_init_states"], calls[-1][1]["show_progress"]) == (
+        None,
+        (),
+        True,
+    )
+    with pytest.raises(ValueError, match="--init-states: expected ids like"):
+        generate.main(["--out", "d", "--init-states", "a-b"])
+    assert "kept 0 demos of 0 wanted" in capsys.readouterr().out  # the report of what (nothing) came back
+
+
 @pytest.mark.sim
 @pytest.mark.slow
 def test_generated_demos_record_their_init_states_and_skip_the_excluded(tmp_path):

@@ -608,40 +608,28 @@ def main(argv: Sequence[str] | None = None) -> int:
         prog="python -m lightning_vrob.data.generate",
         description="Generate LIBERO-layout demos with the scripted expert (resumable).",
     )
+    # each option's dest is the generate_demos argument it sets, so the parsed namespace is the call
     p.add_argument("--suite", default="libero_object", help="LIBERO suite (default libero_object)")
     p.add_argument("--tasks", default="0-9", help="task ids: '0-9', '0,3,5' (default 0-9)")
     p.add_argument("--episodes-per-task", type=int, default=5, help="successful demos wanted per task (default 5)")
     p.add_argument("--image-size", type=int, default=128, help="frame height and width (default 128)")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--out", dest="out_dir", metavar="OUT", required=True, help="output directory")
     p.add_argument("--max-attempts", type=int, default=None, help="most init states tried per task (default all)")
     p.add_argument("--workers", type=int, default=1, help="parallel processes (default 1)")
     p.add_argument("--seed", type=int, default=0, help="reset seed (default 0)")
     p.add_argument("--compression", default="lzf", choices=["lzf", "gzip", "none"], help="image compression")
     p.add_argument("--retry-failed", action="store_true", help="retry init states that failed in an earlier run")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--no-progress", dest="show_progress", action="store_false", help="hide the progress bar")
     p.add_argument("--init-states", default=None, help="candidate init states per task, e.g. '0-19' (default all)")
     p.add_argument("--exclude-init-states", default="", help="init states kept out of the demos, e.g. '30-49'")
     p.add_argument("--action-noise", type=float, default=0.0, help="DART noise std on executed arm actions")
-    args = p.parse_args(argv)
-    reports = generate_demos(
-        args.suite,
-        args.tasks,
-        args.episodes_per_task,
-        args.out,
-        image_size=args.image_size,
-        max_attempts=args.max_attempts,
-        workers=args.workers,
-        seed=args.seed,
-        compression=args.compression,
-        retry_failed=args.retry_failed,
-        show_progress=not args.no_progress,
-        init_states=None if args.init_states is None else parse_tasks(args.init_states, "--init-states"),
-        exclude_init_states=parse_tasks(args.exclude_init_states, "--exclude-init-states")
-        if args.exclude_init_states
-        else (),
-        action_noise=args.action_noise,
-    )
-    print(format_report(reports, args.episodes_per_task))
+    options = vars(p.parse_args(argv))
+    if options["init_states"] is not None:
+        options["init_states"] = parse_tasks(options["init_states"], "--init-states")
+    exclude = options["exclude_init_states"]
+    options["exclude_init_states"] = parse_tasks(exclude, "--exclude-init-states") if exclude else ()
+    reports = generate_demos(**options)
+    print(format_report(reports, options["episodes_per_task"]))
     return 0
 
 
