@@ -12,6 +12,7 @@ from lightning_vrob.sim.shifts.base import Shift, model_set, register_shift, sig
 
 __all__ = ["LIGHT_TABLE", "LightShift"]
 
+#: Lighting: max |relative diffuse change| (brighter or darker), max per-channel colour tint, ambient added (max),
 #: max |specular change|, max tilt of each light's direction (deg), probability that lights cast shadows.
 LIGHT_TABLE: dict[int, dict[str, float]] = {
     1: {"diffuse_frac": 0.20, "tint": 0.05, "ambient": 0.05, "specular": 0.10, "tilt_deg": 10.0, "shadow_prob": 0.2},

@@ -19,7 +19,6 @@ ROBOT_TABLE: dict[int, dict[str, float]] = {
     4: {"joint_offset_rad": 0.20},
     5: {"joint_offset_rad": 0.25},
 }
-#: Lighting: max |relative diffuse change| (brighter or darker), max per-channel colour tint, ambient added (max),
 
 
 @register_shift
