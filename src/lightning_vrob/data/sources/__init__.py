@@ -22,7 +22,6 @@ from lightning_vrob.data.sources.base import (
     EpisodeSource,
     MissingKeyError,
     check_view_keys,
-    decode_attr,
 )
 from lightning_vrob.data.sources.hdf5 import (
     GENERATOR_ATTR,
@@ -30,6 +29,7 @@ from lightning_vrob.data.sources.hdf5 import (
     LIBERO_PROPRIO_KEYS,
     LIBERO_VIEW_KEYS,
     HDF5Source,
+    decode_attr,
     find_hdf5_files,
     generator_info,
     instruction_from_filename,

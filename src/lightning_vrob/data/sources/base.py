@@ -65,15 +65,6 @@ class EpisodeInfo:
         return (self.benchmark_suite, self.benchmark_task_id, self.init_state)
 
 
-def decode_attr(value: Any) -> str:
-    """An HDF5 attribute (bytes, 0-d array, str, ...) as text."""
-    if isinstance(value, bytes):
-        return value.decode("utf-8")
-    if isinstance(value, np.ndarray) and value.shape == ():
-        return decode_attr(value.item())
-    return str(value)
-
-
 def check_view_keys(view_keys: Mapping[str, Any] | None, name: str = "view_keys") -> dict[str, Any] | None:
     """``view_keys`` as ``{"third": ..., "wrist": ...}`` in view order (None passes through).
 

@@ -22,7 +22,6 @@ from lightning_vrob.data.sources.base import (
     EpisodeSource,
     MissingKeyError,
     check_view_keys,
-    decode_attr,
 )
 
 LIBERO_VIEW_KEYS: dict[str, str] = {"third": "agentview_rgb", "wrist": "eye_in_hand_rgb"}
@@ -34,6 +33,15 @@ LIBERO_PROPRIO_KEYS: tuple[str, ...] = ("ee_states", "gripper_states")
 HDF5_SUFFIXES = (".hdf5", ".h5", ".he5")
 
 _SCENE_RE = re.compile(r"^[A-Z0-9_]*?SCENE\d+_")
+
+
+def decode_attr(value: Any) -> str:
+    """An HDF5 attribute (bytes, 0-d array, str, ...) as text."""
+    if isinstance(value, bytes):
+        return value.decode("utf-8")
+    if isinstance(value, np.ndarray) and value.shape == ():
+        return decode_attr(value.item())
+    return str(value)
 
 
 def instruction_from_filename(name: str) -> str:
