@@ -249,8 +249,8 @@ def build_datamodule(paths: list[Path], data: DataConfig, model: ModelConfig, se
     seed = seed if data.seed is None else data.seed
     from lightning_vrob.data import MultiViewDataModule
 
-    kwargs: dict[str, Any] = dict(
-        paths=paths,
+    return MultiViewDataModule(
+        paths,
         batch_size=data.batch_size,
         num_workers=data.num_workers,
         chunk_len=model.chunk_len,
@@ -259,9 +259,6 @@ def build_datamodule(paths: list[Path], data: DataConfig, model: ModelConfig, se
         cache_in_memory=data.cache_in_memory,
         use_proprio=model.proprio_dim > 0,
         seed=seed,
-    )
-    return MultiViewDataModule(
-        **kwargs,
         random_shift=data.random_shift,
         view_keys=data.view_keys,
         action_key=data.action_key,
