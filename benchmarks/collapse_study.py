@@ -371,6 +371,15 @@ def freeze_severities(p: Protocol) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------------------------------------ execution
+def recorded_progress(path: Path) -> dict[str, Any]:
+    """The ``progress`` an earlier process wrote into ``summary.json`` ({} when there is none or it is unreadable)."""
+    try:
+        progress = json.loads(path.read_text()).get("progress", {})
+    except (OSError, ValueError, AttributeError):
+        return {}
+    return progress if isinstance(progress, dict) else {}
+
+
 class Clock:
     """Measured costs of this process (seconds per training step and per episode), for the estimate."""
 
@@ -379,7 +388,6 @@ class Clock:
     def __init__(self, measured: dict[str, float] | None = None) -> None:
         """``measured``: the counters an earlier process wrote (``summary.json`` progress/clock), so a resumed
         study projects its remaining time from this machine's rates from the first line on."""
-        self.train_s = self.train_steps = self.eval_s = self.episodes = 0.0
         for k in self.FIELDS:
             setattr(self, k, float((measured or {}).get(k, 0.0)))
 
@@ -388,10 +396,7 @@ class Clock:
 
     @classmethod
     def from_summary(cls, path: Path) -> Clock:
-        try:
-            return cls(json.loads(path.read_text()).get("progress", {}).get("clock"))
-        except (OSError, ValueError, AttributeError):
-            return cls()
+        return cls(recorded_progress(path).get("clock"))
 
     @property
     def s_per_step(self) -> float:
@@ -527,10 +532,7 @@ def report(p: Protocol, runs: Sequence[Run], progress: dict[str, Any] | None = N
             data.metrics["step"] = data.metrics["step"] + offset(r, p)
         loaded.append(data)
     if progress is None:  # --report: keep what the last working process recorded (its clock included)
-        try:
-            progress = json.loads((p.out / "summary.json").read_text()).get("progress", {})
-        except (OSError, ValueError, AttributeError):
-            progress = {}
+        progress = recorded_progress(p.out / "summary.json")
     summary: dict[str, Any] = {"protocol": p.describe(), "progress": progress, "sweep": {}}
     for axis, by_sev in sweep_rates(p).items():
         summary["sweep"][axis] = {str(s): v for s, v in sorted(by_sev.items())}
