@@ -13,7 +13,9 @@ run and condition, so every comparison is paired):
   severity sweep (SFT seed 0, last)    each axis at severities 1..5 on 20 episodes (init states 30-34); per
                                        axis the severity whose SFT success is in [20 %, 80 %], nearest 50 %
 
-Runs (seed 0 of the first three first: the most informative comparison finishes first):
+Runs (seed 0 of the first three first: the most informative comparison finishes first; within a group the last
+checkpoint, then the sweep and the finals, which test the claims, then the earlier checkpoints, which add curve
+points):
 
   sft          SFT for N steps                       direct_at    Fast-AT l_inf 2/255 (both views) from scratch
   sft_swap     SFT K steps -> View Swap 25 % N-K     sft_at       SFT K -> Fast-AT 2/255
@@ -253,14 +255,15 @@ def plan(p: Protocol, runs: Sequence[Run]) -> list[Job]:
             jobs += [Job("train", r), Job("eval", r, last, "views", CHECKPOINT_CONDITIONS)]
             if r.name == "sft":  # training-init success: cheap (the policy mostly succeeds there), so early
                 jobs.append(Job("seen", r, last, "seen", ("clean",)))
-        for r in group:
-            for s in earlier:
-                shared = r.parent is not None and s == p.sft_steps
-                jobs.append(Job("copy" if shared else "eval", r, s, "views", CHECKPOINT_CONDITIONS))
+        # the finals (gray/blur/shift axes) test the paper's claims; earlier checkpoints only add curve points
         for r in group:
             if not any(j.kind == "sweep" for j in jobs):  # the final shift axes need the SFT sweep's severities
                 jobs += [Job("train", Run("sft", 0)), Job("sweep", Run("sft", 0), last, "sweep", SHIFT_AXES)]
             jobs.append(Job("final", r, last, "final", (*FINAL_VIEW_CONDITIONS, *SHIFT_AXES)))
+        for r in group:
+            for s in earlier:
+                shared = r.parent is not None and s == p.sft_steps
+                jobs.append(Job("copy" if shared else "eval", r, s, "views", CHECKPOINT_CONDITIONS))
     seen: set[tuple[str, str, int, str]] = set()
     unique = []
     for j in jobs:

@@ -90,8 +90,9 @@ def test_plan_finishes_the_main_comparison_first(study, tmp_path):
     # the first SFT->X checkpoint is the SFT one: copied, not rolled out again
     assert "copy sft_swap_s0 @2000 views" in labels and "eval sft_swap_s0 @2000 views" not in labels
     assert labels.index("sweep sft_s0 @5000 sweep") < labels.index("final sft_s0 @5000 final")
-    assert labels.index("final sft_swap_s0 @5000 final") < labels.index("train sft_s1")
-    assert labels[-1] == "final direct_at4_s0 @5000 final"
+    assert labels.index("final sft_swap_s0 @5000 final") < labels.index("eval sft_s0 @4000 views")
+    assert labels.index("eval sft_swap_s0 @4000 views") < labels.index("train sft_s1")
+    assert labels[-1] == "eval direct_at4_s0 @4000 views"
     assert len(labels) == len(set(labels))
     # an SFT->X run alone still trains its parent first
     only = [j.label for j in study.plan(p, [r for r in study.all_runs(1) if r.key == "sft_swap_s0"])]
