@@ -1,7 +1,7 @@
 """The closed-loop view-collapse study on the CPU testbed (issue 12): the paper's Tables 1/3/7 and Fig. 2 at CPU scale.
 
-Every run trains with the library's recipe (``recipes/configs/cpu_policy.yaml``: libero_spatial tasks 0-3, 12
-scripted demos per task, small CNN at 64 px, 5000 steps) on the same demos, then its checkpoints are rolled out on
+Every run trains with the library's recipe (``recipes/configs/cpu_policy.yaml``: libero_spatial tasks 0-3, 24
+scripted demos per task, 8 px per-view random shift, small CNN at 64 px, 5000 steps) on the same demos, then its checkpoints are rolled out on
 the same held-out episodes (init states 30-39 of each task, never a demo's start; the same episode seeds for every
 run and condition, so every comparison is paired):
 
