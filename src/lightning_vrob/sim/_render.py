@@ -15,6 +15,13 @@ Three things live here because every process that renders needs them, in this or
    :func:`make_current` (about 10 us) runs before every render. Together they make frames correct no matter
    when old envs are collected (tested in ``tests/test_sim_env.py``).
 
+4. :func:`out_of_view_geoms` / :func:`hidden_geoms`: view-frustum culling for ``mjv_updateScene``. MuJoCo's
+   renderer has none (it hands every visible geom to OpenGL), and on a CPU machine (Mesa llvmpipe) a frame's
+   cost is the mesh triangles' vertex work: ~0.7 us per face, resolution-independent, 200-250 ms per 128 px
+   LIBERO frame. Geoms whose bounding sphere lies wholly outside the camera's view pyramid add no pixel, so
+   hiding them gives the same frame bit for bit (tested) for less work; it is skipped whenever an off-screen
+   geom could still show (shadows, reflections) or the frustum is not the plain pin-hole one.
+
 And the render context's life: :func:`attach_offscreen_renderer` builds it once with MSAA already set, and
 :func:`close_at_exit` frees the contexts of envs still open at exit while the EGL display is alive.
 """
@@ -28,7 +35,10 @@ import gc
 import os
 import sys
 import weakref
+from collections.abc import Iterator
 from typing import Any
+
+import numpy as np
 
 _GL_PLATFORMS = ("egl", "osmesa", "glx")
 
@@ -172,3 +182,79 @@ def _close_live_envs() -> None:
     for env in list(_LIVE_ENVS):
         with contextlib.suppress(Exception):
             env.close()
+
+
+# Widening of the view pyramid's half-angle tangents before culling: a geom near an edge is always kept, so a
+# rounding difference from MuJoCo's own frustum cannot drop a geom that touches the frame.
+_CULL_MARGIN = 1.05
+
+
+def out_of_view_geoms(
+    model: Any, data: Any, camera_id: int, aspect: float = 1.0, scene: Any | None = None
+) -> np.ndarray | None:
+    """Which geoms a fixed camera cannot see: bounding sphere wholly outside its view pyramid.
+
+    Conservative by construction: a geom is dropped only when its bounding sphere (``geom_rbound`` about
+    ``geom_xpos``) is outside one of the four side planes of the pyramid (widened by 5 %); planes and geoms
+    without a bounding radius are always kept. Needs the kinematics of ``data`` to be current (``mj_forward``),
+    as ``mjv_updateScene`` does.
+
+    Args:
+        model: ``mujoco.MjModel`` or robosuite's wrapper.
+        data: ``mujoco.MjData`` or robosuite's wrapper.
+        camera_id: the fixed camera.
+        aspect: viewport width / height.
+        scene: the ``mujoco.MjvScene`` to be drawn; when its reflection flag is on nothing is culled.
+
+    Returns:
+        (ngeom,) bool mask of geoms to hide, or None when culling could change the frame: reflections are on or
+        a light casts shadows (an off-screen geom can show in a mirror or shadow the view), the camera is orthographic or defined by a sensor size /
+        intrinsics (its frustum is not the pin-hole one assumed here).
+    """
+    import mujoco
+
+    m = getattr(model, "_model", model)
+    d = getattr(data, "_data", data)
+    if not 0 <= camera_id < m.ncam:
+        raise ValueError(f"camera_id: expected 0..{m.ncam - 1}, got {camera_id}")
+    if m.nlight and bool(np.any(m.light_castshadow)):
+        return None
+    if scene is not None and scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION]:
+        return None
+    if bool(getattr(m, "cam_orthographic", np.zeros(m.ncam))[camera_id]):
+        return None
+    if np.any(getattr(m, "cam_sensorsize", np.zeros((m.ncam, 2)))[camera_id] > 0):
+        return None
+    rot = d.cam_xmat[camera_id].reshape(3, 3)  # columns: the camera's x (right), y (up), z (backwards) axes
+    rel = d.geom_xpos - d.cam_xpos[camera_id]
+    x, y, depth = rel @ rot[:, 0], rel @ rot[:, 1], -(rel @ rot[:, 2])
+    tan_v = float(np.tan(np.deg2rad(m.cam_fovy[camera_id]) / 2)) * _CULL_MARGIN
+    tan_h = tan_v * float(aspect)
+    radius = m.geom_rbound
+    out = np.zeros(m.ngeom, dtype=bool)
+    for tan, coord in ((tan_v, y), (tan_v, -y), (tan_h, x), (tan_h, -x)):
+        # signed distance to the side plane {coord = depth * tan}, positive inside
+        out |= (depth * tan - coord) / np.sqrt(1.0 + tan * tan) < -radius
+    out &= (radius > 0) & (m.geom_type != mujoco.mjtGeom.mjGEOM_PLANE)
+    return out
+
+
+@contextlib.contextmanager
+def hidden_geoms(model: Any, mask: np.ndarray | None, geomgroup: Any) -> Iterator[None]:
+    """Hide the masked geoms from ``mjv_updateScene`` for the duration of the block.
+
+    The geoms are moved to a geom group that ``geomgroup`` (the render options' ``vopt.geomgroup``) does not
+    show, and their groups are restored on exit, also on error. Geom groups only filter what is drawn (and
+    ``mj_ray``), never physics. Does nothing when ``mask`` is None or hides nothing, or no group is switched off.
+    """
+    m = getattr(model, "_model", model)
+    off = [g for g in range(len(geomgroup)) if not geomgroup[g]]
+    if mask is None or not off or not mask.any():
+        yield
+        return
+    saved = m.geom_group.copy()
+    m.geom_group[mask] = off[0]
+    try:
+        yield
+    finally:
+        m.geom_group[:] = saved

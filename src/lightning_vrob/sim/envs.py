@@ -51,7 +51,9 @@ from lightning_vrob.sim._render import (
     configure_fast_rendering,
     ensure_gl_backend,
     free_render_context,
+    hidden_geoms,
     make_current,
+    out_of_view_geoms,
 )
 from lightning_vrob.sim.tasks import (  # the task table, re-exported under this module's public names
     SUITE_MAX_STEPS,
@@ -139,6 +141,8 @@ class SimEnv:
         image_size: rendered frame height and width.
         cameras: view name -> MuJoCo camera name.
         fast_render: MSAA and reflections off.
+        frustum_cull: leave geoms the camera cannot see out of each frame's scene (same pixels, less vertex work:
+            ``sim._render.out_of_view_geoms``; ``benchmarks/render_cull.py``). Settable after construction.
         wait_steps: default number of no-op steps after a reset.
         hard_reset: rebuild the env (model from XML, sim, controllers, render context) at every reset, as LIBERO's
             default ``hard_reset=True`` does; False (default) reuses the model (``sim.reset()``, ~0.3 s instead of
@@ -158,6 +162,7 @@ class SimEnv:
         image_size: int = 128,
         cameras: Mapping[str, str] | None = None,
         fast_render: bool = True,
+        frustum_cull: bool = True,
         wait_steps: int = NUM_WAIT_STEPS,
         hard_reset: bool = False,
     ) -> None:
@@ -174,6 +179,7 @@ class SimEnv:
         self.image_size = int(image_size)
         self.cameras = cameras
         self.fast_render = bool(fast_render)
+        self.frustum_cull = _check_flag(frustum_cull, "frustum_cull")
         self.wait_steps = int(wait_steps)
         self.hard_reset = _check_flag(hard_reset, "hard_reset")
         self.raw_env: Any = None
@@ -495,9 +501,13 @@ class SimEnv:
         for v in names:
             rc.cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
             rc.cam.fixedcamid = self._camera_ids[v]
-            mujoco.mjv_updateScene(
-                rc.model._model, rc.data._data, rc.vopt, rc.pert, rc.cam, mujoco.mjtCatBit.mjCAT_ALL, rc.scn
+            cull = (
+                out_of_view_geoms(rc.model, rc.data, self._camera_ids[v], scene=rc.scn) if self.frustum_cull else None
             )
+            with hidden_geoms(rc.model, cull, rc.vopt.geomgroup):
+                mujoco.mjv_updateScene(
+                    rc.model._model, rc.data._data, rc.vopt, rc.pert, rc.cam, mujoco.mjtCatBit.mjCAT_ALL, rc.scn
+                )
             mujoco.mjr_render(viewport, rc.scn, rc.con)
             img = np.empty((size, size, 3), dtype=np.uint8)
             mujoco.mjr_readPixels(rgb=img, depth=None, viewport=viewport, con=rc.con)
