@@ -288,3 +288,25 @@ def test_given_stats_override_computed_ones(one_file: Path, tmp_path: Path) -> N
     assert ds.action_stats == custom
     with pytest.raises(ValueError, match="action_stats: dimension 3"):
         MultiViewChunkDataset(one_file, action_stats=ActionStats.compute(np.zeros((4, 3))))
+
+
+def test_max_episodes_per_file_reads_the_first_demos_only(tmp_path: Path) -> None:
+    big = write_synthetic_libero_hdf5(tmp_path / "big" / "pick_demo.hdf5", num_demos=3, length=10, image_size=16)
+    small = tmp_path / "small" / "pick_demo.hdf5"
+    small.parent.mkdir()
+    with h5py.File(big, "r") as src, h5py.File(small, "w") as dst:  # the same file with its first two demos only
+        data = dst.create_group("data")
+        for k, v in src["data"].attrs.items():
+            data.attrs[k] = v
+        for demo in ("demo_0", "demo_1"):
+            src.copy(src[f"data/{demo}"], data, name=demo)
+    capped = MultiViewChunkDataset(big, max_episodes_per_file=2)
+    assert [e.key for e in capped.episodes] == ["demo_0", "demo_1"]
+    assert MultiViewChunkDataset(big).num_episodes == 3
+    # the demos left out are not read at all: statistics are those of the two demos
+    assert capped.action_stats.to_dict() == MultiViewChunkDataset(small).action_stats.to_dict()
+    assert MultiViewChunkDataset(big, max_episodes_per_file=5).num_episodes == 3
+    with pytest.raises(ValueError, match="max_episodes"):
+        MultiViewChunkDataset(big, max_episodes_per_file=0)
+    with pytest.raises(ValueError, match="max_episodes_per_file: applies to HDF5 files"):
+        MultiViewChunkDataset(capped.sources[0], max_episodes_per_file=1)

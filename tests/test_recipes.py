@@ -304,3 +304,20 @@ def test_cpu_presets_train_a_few_steps(capsys, tmp_path, preset):
         "step000004.ckpt",
     ]
     assert "val/probe/grad_share_third" in out["metrics"] and "train/loss" in Path(out["metrics_csv"]).read_text()
+
+
+def test_generated_demos_read_episodes_per_task_even_when_the_cache_holds_more(tmp_path):
+    from lightning_vrob.data import write_synthetic_libero_hdf5
+    from lightning_vrob.recipe.build import build_datamodule
+    from lightning_vrob.recipe.config import DataConfig, ModelConfig
+
+    cached = write_synthetic_libero_hdf5(tmp_path / "pick_demo.hdf5", num_demos=3, length=10, image_size=16)
+    model = ModelConfig(proprio_dim=0)
+    for source, want in (("generate", 2), (str(cached), 3)):  # a user's own file is read whole
+        dm = build_datamodule([cached], DataConfig(source=source, episodes_per_task=2, val_fraction=0.0), model, 0)
+        dm.setup("fit")
+        assert dm.dataset.num_episodes == want, source
+    with pytest.raises(ValueError, match="max_episodes_per_file"):
+        from lightning_vrob.data import MultiViewDataModule
+
+        MultiViewDataModule(cached, max_episodes_per_file=-1)

@@ -158,10 +158,12 @@ class MultiViewDataModule(LightningDataModule):
             Swap) see the augmented views. The offsets come from a generator of their own seeded from ``seed``
             (saved in checkpoints), not from the global RNG: runs of one seed get the same augmentation whatever
             else draws random numbers. 0 (default): off.
+        max_episodes_per_file: read only the first N demos of each HDF5 file (None: all); the recipe sets it to
+            ``episodes_per_task`` for generated demos, whose cache may hold more from an earlier, larger run.
 
     Raises:
-        ValueError: invalid ``batch_size``, ``num_workers``, ``val_fraction``, ``chunk_len``, ``random_shift`` or
-            normalisation mode.
+        ValueError: invalid ``batch_size``, ``num_workers``, ``val_fraction``, ``chunk_len``, ``random_shift``,
+            ``max_episodes_per_file`` or normalisation mode.
 
     Example:
         >>> import tempfile, pathlib
@@ -200,12 +202,19 @@ class MultiViewDataModule(LightningDataModule):
         persistent_workers: bool | None = None,
         drop_last: bool = False,
         random_shift: int = 0,
+        max_episodes_per_file: int | None = None,
     ) -> None:
         super().__init__()
         check_shift(random_shift, "random_shift")
         for name, value, lo in (("batch_size", batch_size, 1), ("num_workers", num_workers, 0)):
             if not isinstance(value, int) or isinstance(value, bool) or value < lo:
                 raise ValueError(f"{name}: expected an int >= {lo}, got {value!r}")
+        if max_episodes_per_file is not None and (
+            isinstance(max_episodes_per_file, bool)
+            or not isinstance(max_episodes_per_file, int)
+            or max_episodes_per_file < 1
+        ):
+            raise ValueError(f"max_episodes_per_file: expected None or an int >= 1, got {max_episodes_per_file!r}")
         if val_batch_size is not None and (not isinstance(val_batch_size, int) or val_batch_size < 1):
             raise ValueError(f"val_batch_size: expected an int >= 1 or None, got {val_batch_size!r}")
         if not isinstance(chunk_len, int) or isinstance(chunk_len, bool) or chunk_len < 1:
@@ -238,6 +247,7 @@ class MultiViewDataModule(LightningDataModule):
             "persistent_workers": persistent_workers,
             "drop_last": drop_last,
             "random_shift": random_shift,
+            "max_episodes_per_file": max_episodes_per_file,
         }
         self.save_hyperparameters(hparams, logger=False)
         self.paths = paths
@@ -261,6 +271,7 @@ class MultiViewDataModule(LightningDataModule):
         self.persistent_workers = num_workers > 0 if persistent_workers is None else bool(persistent_workers)
         self.drop_last = drop_last
         self.random_shift = random_shift
+        self.max_episodes_per_file = max_episodes_per_file
         self._shift_rng = torch.Generator().manual_seed(stream_seed(seed, _SHIFT_STREAM))
         self._given_action_stats = as_action_stats(action_stats)
         self._given_proprio_stats = as_action_stats(proprio_stats)
@@ -291,6 +302,7 @@ class MultiViewDataModule(LightningDataModule):
             action_stats=self._given_action_stats,
             proprio_stats=self._given_proprio_stats,
             cache_in_memory=self.cache_in_memory,
+            max_episodes_per_file=self.max_episodes_per_file,
         )
         train_ids, val_ids = split_episodes(full.all_episodes, self.val_fraction, self.seed)
         self.dataset = full

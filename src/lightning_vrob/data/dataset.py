@@ -122,6 +122,8 @@ class MultiViewChunkDataset(Dataset):
             The fast path for small datasets; with ``image_size`` the cached frames are rounded to uint8
             after resizing, so values differ from the lazy path by at most 0.5/255.
         episodes: global episode ids to keep (default all); see :meth:`subset`.
+        max_episodes_per_file: read only the first N demos of each HDF5 file (None: all); unlike ``episodes`` the
+            others are not read at all, so the statistics are those of the N demos.
 
     Raises:
         ValueError: ``chunk_len < 1``, bad ``image_size``, ``view_keys`` or normalisation mode.
@@ -158,6 +160,7 @@ class MultiViewChunkDataset(Dataset):
         proprio_stats: ActionStats | Mapping[str, Any] | str | Path | None = None,
         cache_in_memory: bool = False,
         episodes: Sequence[int] | None = None,
+        max_episodes_per_file: int | None = None,
     ) -> None:
         if not isinstance(chunk_len, int) or isinstance(chunk_len, bool) or chunk_len < 1:
             raise ValueError(f"chunk_len: expected an int >= 1, got {chunk_len!r}")
@@ -174,6 +177,7 @@ class MultiViewChunkDataset(Dataset):
             action_key=action_key,
             proprio_keys=proprio_keys,
             use_proprio=use_proprio,
+            max_episodes_per_file=max_episodes_per_file,
         )
         self._flip = [s.default_flip if flip is None else bool(flip) for s in self.sources]
 

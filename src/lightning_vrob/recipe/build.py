@@ -263,6 +263,8 @@ def build_datamodule(paths: list[Path], data: DataConfig, model: ModelConfig, se
         view_keys=data.view_keys,
         action_key=data.action_key,
         proprio_keys=data.proprio_keys,
+        # the demo cache of a suite keeps every demo ever generated: read the number this run asked for
+        max_episodes_per_file=data.episodes_per_task if data.source == "generate" else None,
     )
 
 

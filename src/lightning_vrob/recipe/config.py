@@ -28,7 +28,8 @@ class DataConfig:
             each (the scripted expert covers libero_object and libero_spatial fully, libero_goal/libero_10 in
             part: unsupported tasks are reported and skipped).
         tasks: task ids for ``generate`` in every suite (None: all 10).
-        episodes_per_task: demonstrations per task for ``generate``/``synthetic``.
+        episodes_per_task: demonstrations per task for ``generate``/``synthetic``; with ``generate`` exactly this
+            many are read, the first in init-state order, even when the cache holds more from an earlier run.
         init_states: benchmark init states ``generate`` may start demos from, in order (None: 0, 1, 2, ...).
             The closed-loop evaluation's init states are always excluded, so evaluation stays held out.
         action_noise: ``generate`` with DART-style noise injection: executed action = expert action + Gaussian

@@ -85,14 +85,17 @@ def open_sources(
     action_key: str | None = None,
     proprio_keys: Sequence[str] | None = None,
     use_proprio: bool = True,
+    max_episodes_per_file: int | None = None,
 ) -> list[EpisodeSource]:
     """Resolve paths into sources.
 
     Each entry may be an ``.hdf5`` file, a LeRobot dataset directory (has ``meta/info.json``), a directory of
-    ``*.hdf5`` files (one source per file) or an :class:`EpisodeSource`.
+    ``*.hdf5`` files (one source per file) or an :class:`EpisodeSource`. ``max_episodes_per_file`` keeps the first
+    N demos of each HDF5 file (:class:`HDF5Source` ``max_episodes``).
 
     Raises:
         FileNotFoundError: a path does not exist, or a directory holds neither a LeRobot dataset nor HDF5 files.
+        ValueError: ``max_episodes_per_file`` given for a LeRobot dataset or a ready-made source.
     """
     items = [paths] if isinstance(paths, (str, Path, EpisodeSource)) else list(paths)
     if not items:
@@ -100,12 +103,16 @@ def open_sources(
     sources: list[EpisodeSource] = []
     for item in items:
         if isinstance(item, EpisodeSource):
+            if max_episodes_per_file is not None:
+                raise ValueError(f"max_episodes_per_file: applies to HDF5 files, not to a ready-made source {item!r}")
             sources.append(item)
             continue
         p = Path(item).expanduser()
         if not p.exists():
             raise FileNotFoundError(f"dataset path not found: {str(p)!r}")
         if p.is_dir() and is_lerobot_dir(p):
+            if max_episodes_per_file is not None:
+                raise ValueError(f"max_episodes_per_file: applies to HDF5 files; {str(p)!r} is a LeRobot dataset")
             kw: dict[str, Any] = {"view_keys": view_keys, "use_proprio": use_proprio}
             if action_key is not None:
                 kw["action_key"] = action_key
@@ -127,6 +134,7 @@ def open_sources(
                     action_key=action_key or "actions",
                     proprio_keys=proprio_keys,
                     use_proprio=use_proprio,
+                    max_episodes=max_episodes_per_file,
                 )
             )
     return sources

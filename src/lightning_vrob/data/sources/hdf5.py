@@ -136,8 +136,12 @@ class HDF5Source(EpisodeSource):
         use_proprio: load proprio (False: skip it, the keys need not exist).
         instruction: override the instruction of every episode (default: read from the file, see
             :func:`libero_instruction`).
+        max_episodes: keep only the first N demos (in ``demo_<i>`` order; None: all). A generated task file is
+            a cache that may hold more demos than a run asked for; its demos are in init-state order, so the
+            first N are the ones a fresh N-demo generation would have made.
 
     Raises:
+        ValueError: ``max_episodes`` not None or an int >= 1.
         FileNotFoundError: the file does not exist.
         MissingKeyError: a required group or key is missing (names it, the demo, the file and what exists).
         DataFormatError: image arrays that are not (N,H,W,3) uint8, or lengths that differ between images,
@@ -156,9 +160,15 @@ class HDF5Source(EpisodeSource):
         proprio_keys: Sequence[str] | None = None,
         use_proprio: bool = True,
         instruction: str | None = None,
+        max_episodes: int | None = None,
     ) -> None:
         super().__init__()
         import h5py
+
+        if max_episodes is not None and (
+            isinstance(max_episodes, bool) or not isinstance(max_episodes, int) or max_episodes < 1
+        ):
+            raise ValueError(f"max_episodes: expected None or an int >= 1, got {max_episodes!r}")
 
         self.path = Path(path)
         if not self.path.is_file():
@@ -185,6 +195,7 @@ class HDF5Source(EpisodeSource):
             demos = sorted((k for k in data.keys() if isinstance(data[k], h5py.Group)), key=_demo_sort_key)
             if not demos:
                 raise DataFormatError(f"no demo groups under 'data' in {where}; keys: {sorted(data.keys())}")
+            demos = demos[:max_episodes]
             for demo in demos:
                 g = data[demo]
                 ctx = f"demo {demo!r} of {where}"
