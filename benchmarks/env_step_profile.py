@@ -2,9 +2,10 @@
 
 Usage: ``MUJOCO_GL=egl OMP_NUM_THREADS=1 python benchmarks/env_step_profile.py [--suite libero_spatial --task 0
 --init-state 30 --steps 60]``. Steps the env with zero actions from one init state and prints ms per step, then the
-time inside MuJoCo's ``mj_forward`` / ``mj_step`` per call site (robosuite's ``base.step`` and the OSC controller's
-update both call ``sim.forward()`` each physics substep). A profile, not a benchmark of a change: it compares
-nothing, so no ratio is claimed from it.
+time inside MuJoCo's ``mj_forward`` / ``mj_step`` per call site. With ``--plain`` (``SimEnv.single_forward`` off)
+robosuite's ``base.step`` and the OSC controller's update both call ``sim.forward()`` each physics substep; by
+default the controller's repeat is skipped (``sim._physics``). A profile, not a benchmark of a change: the
+side-by-side ratio is ``benchmarks/sim_speedups.py``'s.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--init-state", type=int, default=30)
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--plain", action="store_true", help="robosuite's own step (both forwards of each substep)")
     a = p.parse_args(argv)
     if a.steps < 1:
         raise SystemExit(f"--steps: expected >= 1, got {a.steps}")
@@ -31,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     from lightning_vrob.sim.envs import make_env
 
     env = make_env(a.suite, a.task, image_size=a.image_size)
+    env.single_forward = not a.plain
     env.reset(a.init_state)
     action = np.zeros(7, dtype=np.float32)
     prof = cProfile.Profile()

@@ -45,6 +45,7 @@ import numpy as np
 from lightning_vrob.conditions import ALL_LIBERO_SUITES
 from lightning_vrob.sim._mujoco import ModelSnapshot, model_snapshot
 from lightning_vrob.sim._mujoco import quat_xyzw_to_axis_angle as quat_to_axis_angle  # public name, kept
+from lightning_vrob.sim._physics import single_forward_step
 from lightning_vrob.sim._render import (
     attach_offscreen_renderer,
     close_at_exit,
@@ -142,7 +143,9 @@ class SimEnv:
         cameras: view name -> MuJoCo camera name.
         fast_render: MSAA and reflections off.
         frustum_cull: leave geoms the camera cannot see out of each frame's scene (same pixels, less vertex work:
-            ``sim._render.out_of_view_geoms``; ``benchmarks/render_cull.py``). Settable after construction.
+            ``sim._render.out_of_view_geoms``; ``benchmarks/sim_speedups.py``). Settable after construction.
+        single_forward: skip the robosuite controller's second ``mj_forward`` of each physics substep (same
+            states bit for bit, ``sim._physics``; ``benchmarks/sim_speedups.py``). Settable after construction.
         wait_steps: default number of no-op steps after a reset.
         hard_reset: rebuild the env (model from XML, sim, controllers, render context) at every reset, as LIBERO's
             default ``hard_reset=True`` does; False (default) reuses the model (``sim.reset()``, ~0.3 s instead of
@@ -163,6 +166,7 @@ class SimEnv:
         cameras: Mapping[str, str] | None = None,
         fast_render: bool = True,
         frustum_cull: bool = True,
+        single_forward: bool = True,
         wait_steps: int = NUM_WAIT_STEPS,
         hard_reset: bool = False,
     ) -> None:
@@ -180,6 +184,7 @@ class SimEnv:
         self.cameras = cameras
         self.fast_render = bool(fast_render)
         self.frustum_cull = _check_flag(frustum_cull, "frustum_cull")
+        self.single_forward = _check_flag(single_forward, "single_forward")
         self.wait_steps = int(wait_steps)
         self.hard_reset = _check_flag(hard_reset, "hard_reset")
         self.raw_env: Any = None
@@ -461,7 +466,10 @@ class SimEnv:
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape[0] != ACTION_DIM or not np.isfinite(a).all():
             raise ValueError(f"action: expected {ACTION_DIM} finite floats, got shape {a.shape}: {a}")
-        obs, _, done, _ = self.raw_env.step(a)
+        if self.single_forward:
+            obs, _, done, _ = single_forward_step(self.raw_env, a)
+        else:
+            obs, _, done, _ = self.raw_env.step(a)
         self._steps += 1
         success = self._check_success(done)
         self._success = self._success or success
