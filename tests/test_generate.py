@@ -87,3 +87,12 @@ def test_generated_demos_record_their_init_states_and_skip_the_excluded(tmp_path
         assert int(f["data/demo_0"].attrs["init_state_index"]) == 1
         gen = json.loads(f["data"].attrs["lightning_vrob_generator"])
         assert (gen["suite"], gen["task_id"]) == ("libero_object", 0)
+
+
+def test_report_says_when_the_cache_holds_more_than_a_run_reads():
+    from lightning_vrob.data.generate import TaskReport, format_report
+
+    reports = [TaskReport("libero_spatial", 0, "a", kept=5), TaskReport("libero_spatial", 1, "b", kept=3)]
+    text = format_report(reports, episodes_per_task=3)
+    assert "kept 8 demos of 6 wanted (the cache holds more" in text and "reads the first 3 per task" in text
+    assert "cache holds more" not in format_report(reports[1:], episodes_per_task=3)

@@ -598,6 +598,8 @@ def format_report(reports: Sequence[TaskReport], episodes_per_task: int | None =
     tried = sum(r.attempted for r in reports)
     ok = sum(r.succeeded for r in reports)
     want = "" if episodes_per_task is None else f" of {episodes_per_task * len(reports)} wanted"
+    if episodes_per_task is not None and any(r.kept > episodes_per_task for r in reports):
+        want += f" (the cache holds more from earlier runs; training reads the first {episodes_per_task} per task)"
     lines.append(f"kept {kept} demos{want}; expert success {ok}/{tried} episodes")
     return "\n".join(lines)
 
