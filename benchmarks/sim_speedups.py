@@ -78,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
         faces_off = len(env.cameras) * _mesh_faces(rc.model, None)
         med = {f: [statistics.median(x[i] for x in times[f]) for i in (0, 1)] for f in (False, True)}
         rows.append((task, med[False], med[True], faces_off, faces_on))
+        del rc  # no reference to the render context may outlive the env (it is freed in env.close())
         env.close()
     print(f"{a.suite} at {a.image_size} px: 8 steps + 1 frame of each view, median of {a.repeats} rounds (ms);")
     print("states and frames identical in every round")
