@@ -487,6 +487,13 @@ def execute(job: Job, p: Protocol, clock: Clock) -> None:
         raise ValueError(f"job kind: unknown {job.kind!r}")
 
 
+def is_done(job: Job, p: Protocol) -> bool:
+    """Nothing left of ``job`` (a copy job: its episodes are in place)."""
+    if job.kind == "copy":
+        return eval_file(p, job.run, job.step, job.part).is_file()
+    return remaining(job, p) == (0, 0)
+
+
 def remaining(job: Job, p: Protocol) -> tuple[int, int]:
     """(training steps, episodes) still to do for ``job`` (the sweep counts its unmeasured severities)."""
     if job.kind == "train":
@@ -660,11 +667,12 @@ def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | N
             on_job(job)
         left, _, _ = estimate(jobs[i + 1 :], p, clock)
         elapsed = time.perf_counter() - t_start
-        progress = {"last_job": job.label, "jobs_done": i + 1, "jobs": len(jobs), "elapsed_s": round(elapsed),
+        done = sum(1 for j in jobs if is_done(j, p))  # not i + 1: jobs later in the plan may be done already
+        progress = {"last_job": job.label, "jobs_done": done, "jobs": len(jobs), "elapsed_s": round(elapsed),
                     "left_s_estimate": round(left), "s_per_step": clock.s_per_step,
                     "s_per_episode": clock.s_per_episode, "clock": clock.state()}  # fmt: skip
         report(p, runs, progress)
-        print(f"[progress] {i + 1}/{len(jobs)} jobs ({job.label}); {elapsed / 60:.1f} min elapsed, ~{left / 60:.0f} min "
+        print(f"[progress] {done}/{len(jobs)} jobs done ({job.label}); {elapsed / 60:.1f} min elapsed, ~{left / 60:.0f} min "
               f"left", flush=True)  # fmt: skip
         if a.max_jobs is not None and worked >= a.max_jobs:
             break

@@ -198,3 +198,15 @@ def test_a_resumed_study_projects_from_the_rates_it_measured(study, tmp_path):
     (tmp_path / "summary.json").write_text("{not json")
     assert study.Clock.from_summary(tmp_path / "summary.json").s_per_step == study.DEFAULT_S_PER_STEP
     assert study.Clock.from_summary(tmp_path / "missing.json").episodes == 0
+
+
+def test_is_done_counts_copied_checkpoints_only_once_copied(study, tmp_path):
+    p = study.Protocol(out=tmp_path)
+    swap = next(r for r in study.all_runs(1) if r.key == "sft_swap_s0")
+    copy = study.Job("copy", swap, p.sft_steps, "views", study.CHECKPOINT_CONDITIONS)
+    assert study.remaining(copy, p) == (0, 0) and not study.is_done(copy, p)  # no episodes of its own to count
+    dst = study.eval_file(p, swap, p.sft_steps, "views")
+    dst.parent.mkdir(parents=True)
+    dst.write_text("")
+    assert study.is_done(copy, p)
+    assert not study.is_done(study.Job("train", swap), p)
