@@ -26,9 +26,12 @@ SFT->X runs start from the matching seed's SFT checkpoint at step K (weights; a 
 N-K steps) and are reported in global steps (K + their own); their first checkpoint *is* the SFT checkpoint, so its
 episodes are copied from the SFT run, not rolled out again.
 
-Resumable across sessions: a finished training run is skipped (an interrupted one resumes from ``last.ckpt``);
-every evaluation appends one JSON line per episode to ``<out>/<run>/eval/step=<S>/<part>.jsonl`` and skips the
-episodes already there; the sweep's choice is frozen in ``<out>/severity.json`` once the sweep is complete. After
+Resumable across sessions and machines: results go to ``benchmarks/results/collapse_study`` (committed as they
+come; git ignores the checkpoints). A finished training run is skipped (an interrupted one resumes from
+``last.ckpt``); every evaluation appends one JSON line per episode to ``<out>/<run>/eval/step=<S>/<part>.jsonl`` and
+skips the episodes already there; the sweep's choice is frozen in ``<out>/severity.json`` once the sweep is
+complete. On a fresh clone a finished run whose checkpoints still have episodes to roll out is trained again and
+must reproduce its recorded training log value for value before its episodes continue (:func:`rebuild`). After
 every job the report (:func:`lightning_vrob.report.write_report`: Tables 1/3/7, McNemar against SFT, reliance maps,
 curves, probe-vs-rollout Spearman) is rebuilt in ``<out>/report`` and ``<out>/summary.json`` is rewritten
 atomically, with the remaining-time estimate.
@@ -71,6 +74,8 @@ FINAL_VIEW_CONDITIONS = ("gray_third", "gray_wrist", *(f"blur_{v}_{s}" for s in 
 BAND = (0.2, 0.8)  # the SFT success band a shift severity is chosen in (issue 12)
 DEFAULT_S_PER_EPISODE = 4.5  # 2 workers, before this process has measured its own
 DEFAULT_S_PER_STEP = 0.08
+DEFAULT_OUT = REPO / "benchmarks" / "results" / "collapse_study"  # records committed, checkpoints git-ignored
+QUICK_OUT = REPO / "runs" / "study_quick"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +88,7 @@ class Run:
     swap: tuple[tuple[str, Any], ...] = ()
     init_from_sft: bool = False  # SFT K steps (the matching seed's sft run) -> this run for N - K steps
     attacked: str = "none"  # Table 7 tag
+    control: str = ""  # a single-view control: the view it never sees (rolled out only with that view blacked out)
 
     @property
     def key(self) -> str:
@@ -126,8 +132,23 @@ def other_runs() -> list[Run]:
     ]
 
 
+# Single-view controls: SFT with one view blacked out on every training step (View Dropout of that view with
+# probability 1), i.e. a policy trained for the other view alone. Rolled out under the matching black-out (its own
+# input; the other conditions would only show it off its training distribution) they tell
+# what one view can do on this testbed when a policy is *trained* to use it alone: the ceiling of any method's
+# success under that black-out, and so whether the `either_sufficient` regime the paper reports for SFT->Swap is
+# reachable here at all.
+def _blacked(view: str) -> tuple[tuple[str, Any], ...]:
+    return (("enabled", True), ("prob", 1.0), ("mode", "dropout"), ("views", view), ("sample_prob", 1.0))
+
+
+def control_runs() -> list[Run]:
+    return [Run("only_wrist", 0, swap=_blacked("third"), control="third"),
+            Run("only_third", 0, swap=_blacked("wrist"), control="wrist")]  # fmt: skip
+
+
 def all_runs(seeds: int) -> list[Run]:
-    return [r for s in range(seeds) for r in first_runs(s)] + other_runs()
+    return first_runs(0) + control_runs() + [r for s in range(1, seeds) for r in first_runs(s)] + other_runs()
 
 
 # ------------------------------------------------------------------------------------------------ protocol
@@ -174,15 +195,17 @@ class Protocol:
         return d
 
 
-def recipe_configs(run_: Run, p: Protocol) -> dict[str, Any]:
-    """The recipe's configuration groups for one run (the preset with the run's AT / Swap and the study's steps)."""
+def recipe_configs(run_: Run, p: Protocol, output_dir: Path | None = None) -> dict[str, Any]:
+    """The recipe's configuration groups for one run (the preset with the run's AT / Swap and the study's steps).
+
+    ``output_dir``: where the run folder goes (default ``p.out``; a rebuild trains in a scratch folder)."""
     from lightning_vrob.recipe import RecipeConfig
 
     cfg = yaml.safe_load(PRESET.read_text())
     g = {k: dict(cfg.get(k, {})) for k in ("data", "model", "train", "probe", "rollout")}
     g["train"].update(
         max_steps=p.steps, val_every_n_steps=p.ckpt_every, checkpoint_every_n_steps=p.ckpt_every, seed=run_.seed,
-        output_dir=str(p.out), run_name=run_.key, ckpt_path="last",
+        output_dir=str(output_dir or p.out), run_name=run_.key, ckpt_path="last",
     )  # fmt: skip
     g["data"]["tasks"] = list(p.tasks)  # the study's tasks are trained and evaluated
     g["data"]["seed"] = 0  # the same demos, split and data order for every run: seeds vary the initialisation
@@ -208,6 +231,97 @@ def checkpoint(run_: Run, p: Protocol, global_step: int) -> Path:
 
 def trained(run_: Run, p: Protocol) -> bool:
     return (p.out / run_.key / "summary.json").is_file()
+
+
+def checkpoint_owner(run_: Run, p: Protocol, global_step: int) -> Run:
+    """The run that trained ``run_``'s checkpoint at ``global_step`` (an SFT->X run's first one is its parent's)."""
+    return run_.parent if run_.parent is not None and global_step == p.sft_steps else run_
+
+
+# ------------------------------------------------------------------------------------------------ rebuilds
+# The study's durable state is its records (committed: run logs, per-episode JSON lines, the sweep's choice); its
+# checkpoints are not (git ignores *.ckpt: a few MB each, dozens of them). On a fresh clone a checkpoint that still
+# has episodes to roll out is rebuilt: the run is trained again (same configuration, seed and demos) in a scratch
+# folder, and its training log must reproduce the recorded one step for step before the new checkpoints are taken
+# in place of the lost ones. Otherwise the run's recorded episodes would belong to another policy than the new ones.
+REBUILD_DIR = "_rebuild"
+REPRO_COLUMNS = ("train/loss", "val/loss", "lr/backbone", "lr/head")  # deterministic columns (not the timings)
+REPRO_RTOL = 1e-12  # relative: the same code on the same kind of machine reproduces its log exactly (CSV holds repr)
+
+
+def verify_reproduced(recorded: Path, rebuilt: Path, key: str) -> int:
+    """Check that a rebuilt run's training log equals the recorded one; returns the number of values compared.
+
+    Raises:
+        RuntimeError: a deterministic column differs (which, where, both values) or the recorded log is missing.
+    """
+    import numpy as np
+    import pandas as pd
+
+    if not recorded.is_file():
+        raise RuntimeError(f"{key}: no recorded training log ({recorded}) to check a rebuilt checkpoint against")
+    a, b = pd.read_csv(recorded), pd.read_csv(rebuilt)
+    compared = 0
+    for col in (c for c in REPRO_COLUMNS if c in a.columns):
+        x = a[["step", col]].dropna()
+        y = b[["step", col]].dropna() if col in b.columns else b.iloc[:0][["step"]].assign(**{col: []})
+        if len(x) != len(y) or not np.array_equal(x["step"].to_numpy(), y["step"].to_numpy()):
+            raise RuntimeError(
+                f"{key}: the rebuilt training log has {col} at {len(y)} steps, the recorded one at {len(x)}: "
+                "not the same run"
+            )
+        rec, new = x[col].to_numpy(float), y[col].to_numpy(float)
+        bad = np.flatnonzero(~np.isclose(new, rec, rtol=REPRO_RTOL, atol=0.0))
+        if bad.size:
+            i = int(bad[0])
+            raise RuntimeError(
+                f"{key}: the rebuilt training does not reproduce the recorded one ({col} at step "
+                f"{int(x['step'].iloc[i])}: recorded {float(rec[i])!r}, rebuilt {float(new[i])!r}; {bad.size} of {len(rec)} values "
+                f"differ). Its recorded episodes belong to another policy: move {recorded.parents[1] / 'eval'} aside "
+                "to evaluate the rebuilt run from scratch, or restore the original checkpoints"
+            )
+        compared += len(rec)
+    return compared
+
+
+def rebuild(run_: Run, p: Protocol, clock: Clock) -> None:
+    """Train ``run_`` again in ``<out>/_rebuild``, check it reproduces its recorded log, and put its checkpoints in place."""
+    from lightning_vrob.recipe import run
+
+    if run_.parent is not None:
+        ensure_checkpoint(run_.parent, p, p.sft_steps, clock)
+    scratch = p.out / REBUILD_DIR
+    new_dir = scratch / run_.key
+    if new_dir.exists():  # an interrupted rebuild: start over (its log must be one uninterrupted run)
+        shutil.rmtree(new_dir)
+    cfg = recipe_configs(run_, p, output_dir=scratch)
+    t0 = time.perf_counter()
+    print(f"[rebuild] {run_.key}: its checkpoints are missing; training {cfg['train'].max_steps} steps again", flush=True)
+    run(**cfg)
+    dt = time.perf_counter() - t0
+    clock.train_s += dt
+    clock.train_steps += cfg["train"].max_steps
+    n = verify_reproduced(p.out / run_.key / "csv" / "metrics.csv", new_dir / "csv" / "metrics.csv", run_.key)
+    dst = p.out / run_.key / "checkpoints"
+    dst.mkdir(parents=True, exist_ok=True)
+    for f in sorted((new_dir / "checkpoints").glob("step*.ckpt")):
+        os.replace(f, dst / f.name)
+    shutil.rmtree(new_dir)
+    print(f"[rebuild] {run_.key}: {dt:.0f} s; its log reproduces the recorded one ({n} values equal)", flush=True)
+
+
+def ensure_checkpoint(run_: Run, p: Protocol, global_step: int, clock: Clock) -> Path:
+    """The checkpoint of ``run_`` at ``global_step``; a finished run whose checkpoints are missing is rebuilt first."""
+    ckpt = checkpoint(run_, p, global_step)
+    if ckpt.is_file():
+        return ckpt
+    owner = checkpoint_owner(run_, p, global_step)
+    if not trained(owner, p):
+        raise FileNotFoundError(f"{run_.key}: no checkpoint for global step {global_step} ({ckpt})")
+    rebuild(owner, p, clock)
+    if not ckpt.is_file():
+        raise FileNotFoundError(f"{run_.key}: the rebuilt run wrote no checkpoint for global step {global_step} ({ckpt})")
+    return ckpt
 
 
 # ------------------------------------------------------------------------------------------------ jobs
@@ -243,7 +357,9 @@ def sweep_file(p: Protocol) -> Path:
 def plan(p: Protocol, runs: Sequence[Run]) -> list[Job]:
     """Every job, in the order that finishes the most informative comparisons first."""
     keys = {r.key for r in runs}
-    groups = [[r for r in first_runs(0) if r.key in keys]]
+    # seed 0's main comparison and the single-view controls (their views tell whether either view alone can
+    # suffice here: read before the finals)
+    groups = [[r for r in first_runs(0) + control_runs() if r.key in keys]]
     groups += [[r for r in first_runs(s) if r.key in keys] for s in range(1, p.seeds)]
     groups += [[r] for r in other_runs() if r.key in keys]
     last, earlier = p.steps, [s for s in p.eval_steps if s != p.steps]
@@ -252,9 +368,11 @@ def plan(p: Protocol, runs: Sequence[Run]) -> list[Job]:
         for r in group:
             if r.parent is not None and r.parent.key not in {j.run.key for j in jobs if j.kind == "train"}:
                 jobs.append(Job("train", r.parent))
-            jobs += [Job("train", r), Job("eval", r, last, "views", CHECKPOINT_CONDITIONS)]
+            conditions = (f"blackout_{r.control}",) if r.control else CHECKPOINT_CONDITIONS
+            jobs += [Job("train", r), Job("eval", r, last, "views", conditions)]
             if r.name == "sft":  # training-init success: cheap (the policy mostly succeeds there), so early
                 jobs.append(Job("seen", r, last, "seen", ("clean",)))
+        group = [r for r in group if not r.control]  # a control: its last checkpoint, its own input only
         # the finals (gray/blur/shift axes) test the paper's claims; earlier checkpoints only add curve points
         for r in group:
             if not any(j.kind == "sweep" for j in jobs):  # the final shift axes need the SFT sweep's severities
@@ -417,9 +535,7 @@ def rollout(p: Protocol, run_: Run, step: int, specs: list[Any], path: Path, clo
     todo = [s for s in specs if s.key not in done_keys(path)]
     if not todo:
         return
-    ckpt = checkpoint(run_, p, step)
-    if not ckpt.is_file():
-        raise FileNotFoundError(f"{run_.key}: no checkpoint for global step {step} ({ckpt})")
+    ckpt = ensure_checkpoint(run_, p, step, clock)
     policy = MultiViewVLAModule.load_from_checkpoint(str(ckpt), map_location="cpu", weights_only=True).eval()
     path.parent.mkdir(parents=True, exist_ok=True)
     _write_json(path.parent / "summary.json", {"step": step})  # the checkpoint's global step, for the report
@@ -445,6 +561,8 @@ def execute(job: Job, p: Protocol, clock: Clock) -> None:
             return
         from lightning_vrob.recipe import run
 
+        if job.run.parent is not None:  # its start: the parent's checkpoint at K (rebuilt if lost)
+            ensure_checkpoint(job.run.parent, p, p.sft_steps, clock)
         cfg = recipe_configs(job.run, p)
         t0 = time.perf_counter()
         print(f"[train] {job.run.key}: {cfg['train'].max_steps} steps", flush=True)
@@ -519,8 +637,28 @@ def remaining(job: Job, p: Protocol) -> tuple[int, int]:
     return 0, max(n - len(done_keys(eval_file(p, job.run, job.step, job.part))), 0)
 
 
+def rebuilds_needed(jobs: Sequence[Job], p: Protocol) -> list[Run]:
+    """Finished runs whose lost checkpoints the remaining ``jobs`` need (see :func:`rebuild`), parents first."""
+    need: list[Run] = []
+
+    def add(owner: Run, global_step: int) -> None:
+        if trained(owner, p) and not checkpoint(owner, p, global_step).is_file() and owner not in need:
+            if owner.parent is not None:
+                add(owner.parent, p.sft_steps)
+            need.append(owner)
+
+    for j in jobs:
+        s, e = remaining(j, p)
+        if e and j.kind in ("eval", "seen", "sweep", "final"):
+            add(checkpoint_owner(j.run, p, j.step), j.step)
+        elif s and j.run.parent is not None:  # an SFT->X run still to train starts from its parent's checkpoint
+            add(j.run.parent, p.sft_steps)
+    return need
+
+
 def estimate(jobs: Sequence[Job], p: Protocol, clock: Clock) -> tuple[float, int, int]:
-    steps = episodes = 0
+    steps = sum(p.steps - offset(r, p) for r in rebuilds_needed(jobs, p))
+    episodes = 0
     for j in jobs:
         s, e = remaining(j, p)
         steps, episodes = steps + s, episodes + e
@@ -592,7 +730,9 @@ def check_same_preset(p: Protocol) -> None:
 # ------------------------------------------------------------------------------------------------ main
 def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace]:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=REPO / "runs" / "study")
+    ap.add_argument("--out", type=Path, default=None,
+                    help=f"results folder (default {DEFAULT_OUT.relative_to(REPO)}: committed, checkpoints "
+                         f"git-ignored; --quick: {QUICK_OUT.relative_to(REPO)})")  # fmt: skip
     ap.add_argument("--quick", action="store_true",
                     help="every stage at toy size (< 15 min): 3 runs x 300 steps, 1 task x 1 init state, 40-step "
                          "episodes, severities 1 and 3")  # fmt: skip
@@ -613,13 +753,13 @@ def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace
     ap.add_argument("--report", action="store_true", help="only rebuild the report and summary.json")
     a = ap.parse_args(argv)
     kw: dict[str, Any] = dict(
-        out=a.out, steps=a.steps, sft_steps=a.sft_steps, ckpt_every=a.ckpt_every, eval_steps=tuple(a.eval_steps),
+        out=a.out if a.out is not None else DEFAULT_OUT, steps=a.steps, sft_steps=a.sft_steps, ckpt_every=a.ckpt_every, eval_steps=tuple(a.eval_steps),
         tasks=tuple(a.tasks), init_states=tuple(a.init_states), sweep_init_states=tuple(a.sweep_init_states),
         workers=a.workers, seeds=a.seeds, severity_override=a.severity,
     )  # fmt: skip
     if a.quick:
         kw.update(
-            out=a.out.with_name(a.out.name + "_quick"), steps=300, sft_steps=100, ckpt_every=100, eval_steps=(100, 300),
+            out=QUICK_OUT if a.out is None else a.out.with_name(a.out.name + "_quick"), steps=300, sft_steps=100, ckpt_every=100, eval_steps=(100, 300),
             tasks=(0,), init_states=(30,), sweep_init_states=(30,), seen_init_states=(1,), severities=(1, 3), max_steps=40, seeds=1,
         )  # fmt: skip
     try:
@@ -649,6 +789,8 @@ def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | N
     print(f"[plan] {len(jobs)} jobs; left: {steps} training steps, ~{eps} episodes, ~{total / 60:.0f} min at "
           f"{clock.s_per_step:.3f} s/step and {clock.s_per_episode:.1f} s/episode", flush=True)  # fmt: skip
     if a.plan:
+        for r in rebuilds_needed(jobs, p):
+            print(f"  rebuild {r.key:<36} left: {p.steps - offset(r, p)} steps (its checkpoints are missing)")
         for j in jobs:
             s, e = remaining(j, p)
             print(f"  {j.label:<44} left: {s} steps, {e} episodes")

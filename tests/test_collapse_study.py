@@ -83,10 +83,13 @@ def test_plan_finishes_the_main_comparison_first(study, tmp_path):
     p = study.Protocol(out=tmp_path, seeds=2)
     jobs = study.plan(p, study.all_runs(2))
     labels = [j.label for j in jobs]
-    assert labels[:7] == [
+    assert labels[:11] == [
         "train sft_s0", "eval sft_s0 @5000 views", "seen sft_s0 @5000 seen", "train direct_at_s0",
         "eval direct_at_s0 @5000 views", "train sft_swap_s0", "eval sft_swap_s0 @5000 views",
+        "train only_wrist_s0", "eval only_wrist_s0 @5000 views", "train only_third_s0", "eval only_third_s0 @5000 views",
     ]  # fmt: skip
+    # the single-view controls: their last checkpoint's view interventions only (no finals, no curve points)
+    assert [x for x in labels if "only_" in x] == labels[7:11]
     # the first SFT->X checkpoint is the SFT one: copied, not rolled out again
     assert "copy sft_swap_s0 @2000 views" in labels and "eval sft_swap_s0 @2000 views" not in labels
     assert labels.index("sweep sft_s0 @5000 sweep") < labels.index("final sft_s0 @5000 final")
@@ -99,6 +102,59 @@ def test_plan_finishes_the_main_comparison_first(study, tmp_path):
     assert only[:2] == ["train sft_s0", "train sft_swap_s0"]
     # ... and the sweep its final shift axes need
     assert only.index("sweep sft_s0 @5000 sweep") < only.index("final sft_swap_s0 @5000 final")
+
+
+def test_single_view_controls_black_out_one_view_on_every_training_step(study, tmp_path):
+    p = study.Protocol(out=tmp_path)
+    runs = {r.key: r for r in study.all_runs(1)}
+    for key, blacked in (("only_wrist_s0", "third"), ("only_third_s0", "wrist")):
+        swap = study.recipe_configs(runs[key], p)["swap"]
+        assert (swap.enabled, swap.prob, swap.mode, swap.views, swap.sample_prob) == (True, 1.0, "dropout", blacked, 1.0)
+        assert runs[key].attacked == "none" and runs[key].parent is None
+        (job,) = [j for j in study.plan(p, [runs[key]]) if j.kind == "eval"]  # its own input only
+        assert job.conditions == (f"blackout_{blacked}",) and study.remaining(job, p) == (0, 40)
+
+
+def _log(path: Path, rows: list[tuple[int, float | str, float | str]]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("step,train/loss,val/loss,val/probe/seconds\n" + "".join(f"{s},{a},{b},{s * 0.37}\n" for s, a, b in rows))
+    return path
+
+
+def test_a_rebuilt_run_must_reproduce_the_recorded_log(study, tmp_path):
+    rows = [(9, 0.5, ""), (19, 0.25, ""), (19, "", 0.125)]
+    recorded = _log(tmp_path / "rec" / "csv" / "metrics.csv", rows)
+    same = _log(tmp_path / "new" / "csv" / "metrics.csv", rows)
+    same.write_text(same.read_text().replace("0.37", "0.99"))  # timings may differ
+    assert study.verify_reproduced(recorded, same, "sft_s0") == 3
+    other = _log(tmp_path / "other.csv", [(9, 0.5, ""), (19, 0.2500001, ""), (19, "", 0.125)])
+    with pytest.raises(RuntimeError, match=r"sft_s0: .*train/loss at step 19: recorded 0.25, rebuilt 0.2500001.*eval"):
+        study.verify_reproduced(recorded, other, "sft_s0")
+    shorter = _log(tmp_path / "short.csv", rows[:1] + rows[2:])
+    with pytest.raises(RuntimeError, match="train/loss at 1 steps, the recorded one at 2"):
+        study.verify_reproduced(recorded, shorter, "sft_s0")
+    with pytest.raises(RuntimeError, match="no recorded training log"):
+        study.verify_reproduced(tmp_path / "missing.csv", same, "sft_s0")
+
+
+def test_lost_checkpoints_of_finished_runs_are_planned_for_a_rebuild(study, tmp_path):
+    p = study.Protocol(out=tmp_path)
+    runs = {r.key: r for r in study.all_runs(1)}
+    jobs = study.plan(p, [runs["sft_s0"], runs["sft_swap_s0"]])
+    assert study.rebuilds_needed(jobs, p) == []  # nothing trained yet: training, not rebuilding
+    for key in ("sft_s0", "sft_swap_s0"):  # both finished on another machine: records, no checkpoints
+        (tmp_path / key).mkdir()
+        (tmp_path / key / "summary.json").write_text("{}")
+    assert study.rebuilds_needed(jobs, p) == [runs["sft_s0"], runs["sft_swap_s0"]]  # the parent first
+    _, steps, _ = study.estimate(jobs, p, study.Clock())
+    assert steps == p.steps + (p.steps - p.sft_steps)
+    ckpt = study.checkpoint(runs["sft_swap_s0"], p, p.steps)
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(b"")
+    # sft_swap's last checkpoint is there, but its earlier one (step 4000) and the parent's are not
+    assert study.rebuilds_needed(jobs, p) == [runs["sft_s0"], runs["sft_swap_s0"]]
+    with pytest.raises(FileNotFoundError, match="direct_at_s0: no checkpoint for global step 5000"):
+        study.ensure_checkpoint(runs["direct_at_s0"], p, p.steps, study.Clock())  # not trained: nothing to rebuild
 
 
 def test_sft_continuations_use_global_steps(study, tmp_path):
@@ -160,6 +216,19 @@ def test_quick_study_runs_every_stage(study, tmp_path, capsys):
     kinds.clear()
     assert study.main(argv, on_job=lambda j: kinds.append(j.kind)) == 0
     assert "[train]" not in capsys.readouterr().out and set(kinds) <= {"copy", "sweep"}
+    # a fresh clone: the records came with it, the checkpoints (git-ignored) did not. The SFT run's last final
+    # episode is still to do: the run is trained again, reproduces its log, and only that episode is rolled out
+    for ckpt in (quick / "sft_s0" / "checkpoints").glob("*.ckpt"):
+        ckpt.unlink()
+    final_path = quick / "sft_s0" / "eval" / "step=300" / "final.jsonl"
+    lines = final_path.read_text().splitlines(keepends=True)
+    final_path.write_text("".join(lines[:-1]))
+    assert study.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "[rebuild] sft_s0" in out and "reproduces the recorded one" in out and "[train]" not in out
+    assert sorted(final_path.read_text().splitlines()) == sorted(x.rstrip("\n") for x in lines)
+    assert (quick / "sft_s0" / "checkpoints" / "step000300.ckpt").is_file()
+    assert not (quick / study.REBUILD_DIR / "sft_s0").exists()
 
 
 def test_episodes_without_an_outcome_are_run_again(study, tmp_path):
