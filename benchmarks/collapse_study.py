@@ -296,7 +296,9 @@ def rebuild(run_: Run, p: Protocol, clock: Clock) -> None:
         shutil.rmtree(new_dir)
     cfg = recipe_configs(run_, p, output_dir=scratch)
     t0 = time.perf_counter()
-    print(f"[rebuild] {run_.key}: its checkpoints are missing; training {cfg['train'].max_steps} steps again", flush=True)
+    print(
+        f"[rebuild] {run_.key}: its checkpoints are missing; training {cfg['train'].max_steps} steps again", flush=True
+    )
     run(**cfg)
     dt = time.perf_counter() - t0
     clock.train_s += dt
@@ -320,7 +322,9 @@ def ensure_checkpoint(run_: Run, p: Protocol, global_step: int, clock: Clock) ->
         raise FileNotFoundError(f"{run_.key}: no checkpoint for global step {global_step} ({ckpt})")
     rebuild(owner, p, clock)
     if not ckpt.is_file():
-        raise FileNotFoundError(f"{run_.key}: the rebuilt run wrote no checkpoint for global step {global_step} ({ckpt})")
+        raise FileNotFoundError(
+            f"{run_.key}: the rebuilt run wrote no checkpoint for global step {global_step} ({ckpt})"
+        )
     return ckpt
 
 

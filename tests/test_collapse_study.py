@@ -109,7 +109,8 @@ def test_single_view_controls_black_out_one_view_on_every_training_step(study, t
     runs = {r.key: r for r in study.all_runs(1)}
     for key, blacked in (("only_wrist_s0", "third"), ("only_third_s0", "wrist")):
         swap = study.recipe_configs(runs[key], p)["swap"]
-        assert (swap.enabled, swap.prob, swap.mode, swap.views, swap.sample_prob) == (True, 1.0, "dropout", blacked, 1.0)
+        got = (swap.enabled, swap.prob, swap.mode, swap.views, swap.sample_prob)
+        assert got == (True, 1.0, "dropout", blacked, 1.0)
         assert runs[key].attacked == "none" and runs[key].parent is None
         (job,) = [j for j in study.plan(p, [runs[key]]) if j.kind == "eval"]  # its own input only
         assert job.conditions == (f"blackout_{blacked}",) and study.remaining(job, p) == (0, 40)
@@ -117,7 +118,9 @@ def test_single_view_controls_black_out_one_view_on_every_training_step(study, t
 
 def _log(path: Path, rows: list[tuple[int, float | str, float | str]]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("step,train/loss,val/loss,val/probe/seconds\n" + "".join(f"{s},{a},{b},{s * 0.37}\n" for s, a, b in rows))
+    path.write_text(
+        "step,train/loss,val/loss,val/probe/seconds\n" + "".join(f"{s},{a},{b},{s * 0.37}\n" for s, a, b in rows)
+    )
     return path
 
 
