@@ -39,6 +39,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from lightning_vrob._checks import is_int, is_real
 from lightning_vrob._registry import NameRegistry
 from lightning_vrob.conditions import VIEW_NAMES
 
@@ -143,7 +144,7 @@ def resolve_eps(eps: float | Mapping[str, float], target_views: Sequence[str]) -
     else:
         out = {v: eps for v in target_views}
     for v, e in out.items():
-        if isinstance(e, bool) or not isinstance(e, (int, float)) or not math.isfinite(e) or e < 0:
+        if not is_real(e, 0):
             raise ValueError(f"eps: expected a finite number >= 0 for view {v!r}, got {e!r}")
     return {v: float(e) for v, e in out.items()}
 
@@ -291,7 +292,7 @@ def pgd(
         True
     """
     _check_norm(norm)
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+    if not is_int(steps, 1):
         raise ValueError(f"steps: expected an int >= 1, got {steps!r}")
     if not isinstance(loss_scale, (int, float)) or not math.isfinite(loss_scale) or loss_scale <= 0:
         raise ValueError(f"loss_scale: expected a finite number > 0, got {loss_scale!r}")

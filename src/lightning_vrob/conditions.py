@@ -22,10 +22,11 @@ Example:
 
 from __future__ import annotations
 
-import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
+
+from lightning_vrob._checks import is_real
 
 __all__ = [
     "ALL_LIBERO_SUITES",
@@ -137,9 +138,7 @@ def format_strength(strength: float) -> str:
     Raises:
         ValueError: not a finite number >= 0.
     """
-    if isinstance(strength, bool) or not isinstance(strength, (int, float)) or not math.isfinite(strength):
-        raise ValueError(f"blur strength: expected a finite number >= 0, got {strength!r}")
-    if strength < 0:
+    if not is_real(strength, 0):
         raise ValueError(f"blur strength: expected a finite number >= 0, got {strength!r}")
     return str(int(strength)) if float(strength).is_integer() else str(strength)
 

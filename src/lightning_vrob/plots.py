@@ -25,6 +25,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import VIEW_NAMES, format_strength, parse_condition
 from lightning_vrob.metrics import DEFAULT_SUFFICIENT_RATIO, REGIMES
 from lightning_vrob.metrics import regime as regime_of
@@ -402,7 +403,7 @@ def plot_curves(
         >>> plot_curves(h, os.path.join(tempfile.mkdtemp(), "curves.png")).suffix
         '.png'
     """
-    if isinstance(ncols, bool) or not isinstance(ncols, int) or ncols < 1:
+    if not is_int(ncols, 1):
         raise ValueError(f"ncols: expected a positive int, got {ncols!r}")
     named, single = _histories(history)
     if keys is None:

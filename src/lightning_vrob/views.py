@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 # SENSOR_NOISE_KINDS is re-exported here (``lightning_vrob.views.SENSOR_NOISE_KINDS`` is public); conditions owns it
+from lightning_vrob._checks import is_int, is_real
 from lightning_vrob.conditions import SENSOR_NOISE_KINDS, VIEW_NAMES, Condition, parse_condition
 
 __all__ = [
@@ -105,7 +106,7 @@ def random_derangement(n: int, generator: torch.Generator | None = None) -> Tens
         >>> sorted(p.tolist()), bool((p != torch.arange(5)).all())
         ([0, 1, 2, 3, 4], True)
     """
-    if isinstance(n, bool) or not isinstance(n, int) or n < 2:
+    if not is_int(n, 2):
         raise ValueError(f"n: a derangement needs n >= 2 elements, got {n!r}")
     ident = torch.arange(n)
     while True:
@@ -299,9 +300,7 @@ def blur_sigma(strength: float, height: int) -> float:
         >>> blur_sigma(6, 224), blur_sigma(8, 112)
         (3.0, 2.0)
     """
-    if isinstance(strength, bool) or not isinstance(strength, (int, float)) or not math.isfinite(strength):
-        raise ValueError(f"strength: expected a finite number >= 0, got {strength!r}")
-    if strength < 0:
+    if not is_real(strength, 0):
         raise ValueError(f"strength: expected a finite number >= 0, got {strength!r}")
     return float(strength) / 2.0 * height / 224.0
 
@@ -579,7 +578,7 @@ def sensor_noise(img: Tensor, kind: str, severity: int, generator: torch.Generat
     """
     if kind not in SENSOR_NOISE_KINDS:
         raise ValueError(f"kind: expected one of {list(SENSOR_NOISE_KINDS)}, got {kind!r}")
-    if isinstance(severity, bool) or not isinstance(severity, int) or not 1 <= severity <= 5:
+    if not is_int(severity, 1, 5):
         raise ValueError(f"severity: expected an int in 1..5, got {severity!r}")
     x, squeezed = _as_batch(img)
     if kind == "gaussian":

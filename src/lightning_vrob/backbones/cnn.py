@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.backbones.registry import register_backbone
 from lightning_vrob.batch import VIEW_NAMES
 
@@ -138,7 +139,7 @@ def check_fusion_sizes(
         "vocab_buckets": vocab_buckets,
     }
     for name, val in sizes.items():
-        if isinstance(val, bool) or not isinstance(val, int) or val < 1:
+        if not is_int(val, 1):
             raise ValueError(f"{name}: expected a positive int, got {val!r}")
 
 

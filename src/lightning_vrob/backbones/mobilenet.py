@@ -44,6 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.backbones.cnn import SmallCNNBackbone, check_fusion_sizes, init_query_fusion
 from lightning_vrob.backbones.registry import register_backbone
 from lightning_vrob.batch import VIEW_NAMES
@@ -469,11 +470,7 @@ class MobileNetBackbone(nn.Module):
             raise ValueError(f"hidden_size: expected a multiple of heads ({heads}), got {hidden_size}")
         if image_size < 32:
             raise ValueError(f"image_size: expected at least 32 (MobileNetV2 has stride 32), got {image_size}")
-        if trainable_blocks is not None and (
-            isinstance(trainable_blocks, bool)
-            or not isinstance(trainable_blocks, int)
-            or not 0 <= trainable_blocks <= NUM_FEATURE_BLOCKS
-        ):
+        if trainable_blocks is not None and not is_int(trainable_blocks, 0, NUM_FEATURE_BLOCKS):
             raise ValueError(
                 f"trainable_blocks: expected None or an int in [0, {NUM_FEATURE_BLOCKS}], got {trainable_blocks!r}"
             )

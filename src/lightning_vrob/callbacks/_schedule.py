@@ -18,7 +18,7 @@ three properties at no cost:
 
 from __future__ import annotations
 
-import math
+from lightning_vrob._checks import is_int, is_real
 
 _MASK64 = (1 << 64) - 1
 
@@ -164,16 +164,14 @@ class StepSchedule:
 
 def validate_prob(name: str, value: object) -> float:
     """Check that ``value`` is a real number in ``[0, 1]``; raise ``ValueError`` naming ``name`` otherwise."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"{name}: expected a number in [0, 1], got {value!r}")
-    if not 0.0 <= float(value) <= 1.0:
+    if not is_real(value, 0, 1):
         raise ValueError(f"{name}: expected a number in [0, 1], got {value!r}")
     return float(value)
 
 
 def validate_int(name: str, value: object, *, minimum: int | None = None) -> int:
     """Check that ``value`` is an int (not a bool), optionally ``>= minimum``; raise ``ValueError`` otherwise."""
-    if isinstance(value, bool) or not isinstance(value, int) or (minimum is not None and value < minimum):
+    if not is_int(value, minimum):
         expected = "an int" if minimum is None else f"an int >= {minimum}"
         raise ValueError(f"{name}: expected {expected}, got {value!r}")
     return int(value)

@@ -26,6 +26,7 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from typing_extensions import override
 
+from lightning_vrob._checks import is_int, is_real
 from lightning_vrob.callbacks import _closed_loop_files as files
 from lightning_vrob.callbacks._schedule import mix_seed
 from lightning_vrob.conditions import LIBERO_SUITES, parse_condition
@@ -88,17 +89,17 @@ def build_episode_plan(
         raise ValueError(f"task_ids: no task ids for suite(s) {missing}; got keys {sorted(tasks)}")
     for s in suites:
         ids = tasks[s]
-        if isinstance(ids, (str, bytes)) or not ids or not all(_is_nonneg_int(t) for t in ids):
+        if isinstance(ids, (str, bytes)) or not ids or not all(is_int(t, 0) for t in ids):
             raise ValueError(f"task_ids: expected a non-empty sequence of ints >= 0 for suite {s!r}, got {ids!r}")
-    if _is_nonneg_int(init_states):
+    if is_int(init_states, 0):
         if init_states < 1:
             raise ValueError(f"init_states: expected an int >= 1 or a sequence of ints >= 0, got {init_states!r}")
         inits = list(range(int(init_states)))
-    elif isinstance(init_states, Sequence) and init_states and all(_is_nonneg_int(i) for i in init_states):
+    elif isinstance(init_states, Sequence) and init_states and all(is_int(i, 0) for i in init_states):
         inits = [int(i) for i in init_states]
     else:
         raise ValueError(f"init_states: expected an int >= 1 or a sequence of ints >= 0, got {init_states!r}")
-    if severity is not None and (not _is_nonneg_int(severity) or severity < 1):
+    if severity is not None and not is_int(severity, 1):
         raise ValueError(f"severity: expected None or an int >= 1, got {severity!r}")
     from lightning_vrob.sim.rollout import EpisodeSpec  # numpy-only import; the simulator is imported by workers
 
@@ -119,10 +120,6 @@ def build_episode_plan(
                         )
                     )
     return plan
-
-
-def _is_nonneg_int(x: Any) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool) and x >= 0
 
 
 def _spec_field(spec: Any, name: str, default: Any = None) -> Any:
@@ -279,17 +276,15 @@ class ClosedLoopEvalCallback(Callback):
         if every_n_epochs is None and every_n_steps is None:
             raise ValueError("every_n_epochs: expected an int >= 1 when every_n_steps is None, got None")
         for name, v in (("every_n_epochs", every_n_epochs), ("every_n_steps", every_n_steps)):
-            if v is not None and (not _is_nonneg_int(v) or v < 1):
+            if v is not None and not is_int(v, 1):
                 raise ValueError(f"{name}: expected None or an int >= 1, got {v!r}")
-        if not _is_nonneg_int(num_workers) or num_workers < 1:
+        if not is_int(num_workers, 1):
             raise ValueError(f"num_workers: expected an int >= 1, got {num_workers!r}")
-        if not _is_nonneg_int(video_episodes):
+        if not is_int(video_episodes, 0):
             raise ValueError(f"video_episodes: expected an int >= 0, got {video_episodes!r}")
-        if not _is_nonneg_int(seed):
+        if not is_int(seed, 0):
             raise ValueError(f"seed: expected an int >= 0, got {seed!r}")
-        if isinstance(sufficient_ratio, bool) or not isinstance(sufficient_ratio, (int, float)):
-            raise ValueError(f"sufficient_ratio: expected a number in (0, 1], got {sufficient_ratio!r}")
-        if not 0.0 < float(sufficient_ratio) <= 1.0:
+        if not is_real(sufficient_ratio, 0, 1, lo_open=True):
             raise ValueError(f"sufficient_ratio: expected a number in (0, 1], got {sufficient_ratio!r}")
         if runner is not None and not callable(runner):
             raise ValueError(

@@ -24,6 +24,7 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_warn
 from typing_extensions import override
 
+from lightning_vrob._checks import is_real
 from lightning_vrob.callbacks._common import NamedCallback, warn_if_metrics_collide
 from lightning_vrob.callbacks._schedule import StepSchedule, validate_int
 from lightning_vrob.callbacks.fast_at import FastATCallback
@@ -116,7 +117,7 @@ class CollapseAlarm(NamedCallback):
             ("swap_increment", swap_increment),
             ("max_swap_prob", max_swap_prob),
         ):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= float(v) <= 1.0:
+            if not is_real(v, 0, 1):
                 raise ValueError(f"{name}: expected a number in [0, 1], got {v!r}")
         if not low < high:
             raise ValueError(f"low, high: expected low < high, got low={low!r}, high={high!r}")

@@ -48,6 +48,7 @@ from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor
 from typing_extensions import override
 
+from lightning_vrob._checks import is_real
 from lightning_vrob.attacks import NORMS, get_attack, perturbation_norms, pgd, resolve_eps
 from lightning_vrob.batch import replace_views
 from lightning_vrob.callbacks._common import (
@@ -238,7 +239,7 @@ class FastATCallback(ScheduledCallback):
             validate_int("guard_every_n_steps", guard_every_n_steps, minimum=1)
         self.guard_every_n_steps = guard_every_n_steps
         self.guard_steps = validate_int("guard_steps", guard_steps, minimum=1)
-        if not isinstance(guard_ratio, (int, float)) or isinstance(guard_ratio, bool) or not 0 <= guard_ratio <= 1:
+        if not is_real(guard_ratio, 0, 1):
             raise ValueError(f"guard_ratio: expected a number in [0, 1], got {guard_ratio!r}")
         self.guard_ratio = float(guard_ratio)
 

@@ -24,7 +24,6 @@ raise the View Swap probability) when one view's share stays outside a band for 
 from __future__ import annotations
 
 import inspect
-import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import nullcontext
@@ -38,6 +37,7 @@ from torch.utils.data import Dataset, default_collate
 from tqdm import tqdm
 from typing_extensions import override
 
+from lightning_vrob._checks import is_real
 from lightning_vrob.attacks import NORMS, fgsm_rs
 from lightning_vrob.batch import replace_views, validate_batch
 from lightning_vrob.callbacks._common import (
@@ -243,11 +243,9 @@ class ViewRelianceProbe(NamedCallback):
         self._at_start = at_start
         self._progress_bar = progress_bar
         self._warned_half = False
-        if isinstance(eps, bool) or not isinstance(eps, (int, float)) or not math.isfinite(eps) or eps <= 0:
+        if not is_real(eps, 0, lo_open=True):
             raise ValueError(f"eps: expected a finite number > 0 (pixel units, e.g. 2/255), got {eps!r}")
-        if alpha is not None and (
-            isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not math.isfinite(alpha) or alpha <= 0
-        ):
+        if alpha is not None and not is_real(alpha, 0, lo_open=True):
             raise ValueError(f"alpha: expected None or a finite number > 0, got {alpha!r}")
         if norm not in NORMS:
             raise ValueError(f"norm: expected one of {list(NORMS)}, got {norm!r}")

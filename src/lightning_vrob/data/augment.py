@@ -16,6 +16,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from lightning_vrob._checks import is_int
+
 
 def check_shift(pad: object, name: str = "random_shift") -> int:
     """``pad`` as an int >= 0.
@@ -23,7 +25,7 @@ def check_shift(pad: object, name: str = "random_shift") -> int:
     Raises:
         ValueError: not an int (bools refused) or negative; the message names ``name`` and the value.
     """
-    if not isinstance(pad, int) or isinstance(pad, bool) or pad < 0:
+    if not is_int(pad, 0):
         raise ValueError(f"{name}: expected an int >= 0 (pixels of padding), got {pad!r}")
     return pad
 

@@ -21,6 +21,7 @@ from lightning.pytorch.utilities.model_helpers import is_overridden
 from torch.utils.data import DataLoader
 from typing_extensions import override
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.batch import VIEW_NAMES
 from lightning_vrob.data.augment import check_shift
 from lightning_vrob.data.augment import random_shift as shift_images
@@ -207,17 +208,13 @@ class MultiViewDataModule(LightningDataModule):
         super().__init__()
         check_shift(random_shift, "random_shift")
         for name, value, lo in (("batch_size", batch_size, 1), ("num_workers", num_workers, 0)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < lo:
+            if not is_int(value, lo):
                 raise ValueError(f"{name}: expected an int >= {lo}, got {value!r}")
-        if max_episodes_per_file is not None and (
-            isinstance(max_episodes_per_file, bool)
-            or not isinstance(max_episodes_per_file, int)
-            or max_episodes_per_file < 1
-        ):
+        if max_episodes_per_file is not None and not is_int(max_episodes_per_file, 1):
             raise ValueError(f"max_episodes_per_file: expected None or an int >= 1, got {max_episodes_per_file!r}")
         if val_batch_size is not None and (not isinstance(val_batch_size, int) or val_batch_size < 1):
             raise ValueError(f"val_batch_size: expected an int >= 1 or None, got {val_batch_size!r}")
-        if not isinstance(chunk_len, int) or isinstance(chunk_len, bool) or chunk_len < 1:
+        if not is_int(chunk_len, 1):
             raise ValueError(f"chunk_len: expected an int >= 1, got {chunk_len!r}")
         if not 0.0 <= float(val_fraction) < 1.0:
             raise ValueError(f"val_fraction: expected a value in [0, 1), got {val_fraction!r}")

@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.batch import VIEW_NAMES
 from lightning_vrob.data import sources as _sources
 from lightning_vrob.data.sources import (
@@ -61,7 +62,7 @@ def __getattr__(name: str) -> Any:
 def _to_hw(size: int | Sequence[int] | None, name: str = "image_size") -> tuple[int, int] | None:
     if size is None:
         return None
-    if isinstance(size, int) and not isinstance(size, bool):
+    if is_int(size):
         hw = (size, size)
     elif isinstance(size, Sequence) and len(size) == 2 and all(isinstance(s, int) for s in size):
         hw = (int(size[0]), int(size[1]))
@@ -162,7 +163,7 @@ class MultiViewChunkDataset(Dataset):
         episodes: Sequence[int] | None = None,
         max_episodes_per_file: int | None = None,
     ) -> None:
-        if not isinstance(chunk_len, int) or isinstance(chunk_len, bool) or chunk_len < 1:
+        if not is_int(chunk_len, 1):
             raise ValueError(f"chunk_len: expected an int >= 1, got {chunk_len!r}")
         check_norm_mode(normalization, "normalization")
         if proprio_normalization is not None:

@@ -45,6 +45,8 @@ from typing import Any
 
 import numpy as np
 
+from lightning_vrob._checks import is_int, is_real
+
 _PARTS = ".parts"
 _ATTEMPTS = "attempts.jsonl"
 GENERATOR_VERSION = "lightning_vrob.sim.expert/1"
@@ -373,7 +375,7 @@ def generate_task(
     from lightning_vrob.sim.envs import NUM_WAIT_STEPS, libero_task_info, make_env
     from lightning_vrob.sim.expert import UnsupportedTaskError, run_expert
 
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+    if not is_int(episodes, 1):
         raise ValueError(f"episodes: expected an int >= 1, got {episodes!r}")
     comp = _compression(compression)
     _check_noise(action_noise)
@@ -446,7 +448,7 @@ def generate_task(
 
 
 def _check_noise(action_noise: float) -> None:
-    if isinstance(action_noise, bool) or not isinstance(action_noise, (int, float)) or not 0 <= action_noise < 1:
+    if not is_real(action_noise, 0, 1, hi_open=True):
         raise ValueError(f"action_noise: expected a std in [0, 1) (env action units), got {action_noise!r}")
 
 
@@ -526,9 +528,9 @@ def generate_demos(
     from tqdm.auto import tqdm
 
     ids = parse_tasks(tasks)
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+    if not is_int(workers, 1):
         raise ValueError(f"workers: expected an int >= 1, got {workers!r}")
-    if isinstance(episodes_per_task, bool) or not isinstance(episodes_per_task, int) or episodes_per_task < 1:
+    if not is_int(episodes_per_task, 1):
         raise ValueError(f"episodes_per_task: expected an int >= 1, got {episodes_per_task!r}")
     _compression(compression)
     _check_noise(action_noise)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from lightning_vrob._checks import is_int
+
 
 class ResidualMLPBlock(nn.Module):
     """Pre-norm residual MLP block (LayerNorm -> Linear -> GELU -> Linear, added to the input)."""
@@ -20,7 +22,7 @@ class ResidualMLPBlock(nn.Module):
 
 
 def check_positive(name: str, value: int) -> int:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+    if not is_int(value, 1):
         raise ValueError(f"{name}: expected a positive int, got {value!r}")
     return value
 

@@ -17,6 +17,7 @@ from typing import Any
 import torch
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import ALL_LIBERO_SUITES, parse_condition
 from lightning_vrob.recipe.config import (
     NUM_BENCHMARK_INIT_STATES,
@@ -59,7 +60,7 @@ def _check_suites(option: str, suites: Sequence[str]) -> None:
 def _check_ids(option: str, ids: Sequence[int] | None, upper: int) -> None:
     if ids is None:
         return
-    if not ids or any(isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < upper for i in ids):
+    if not ids or not all(is_int(i, 0, upper - 1) for i in ids):
         raise _fail(option, f"expected a non-empty list of ints in [0, {upper}), got {ids!r}")
 
 

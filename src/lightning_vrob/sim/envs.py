@@ -42,6 +42,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import ALL_LIBERO_SUITES
 from lightning_vrob.sim._mujoco import ModelSnapshot, model_snapshot
 from lightning_vrob.sim._mujoco import quat_xyzw_to_axis_angle as quat_to_axis_angle  # public name, kept
@@ -170,9 +171,9 @@ class SimEnv:
         wait_steps: int = NUM_WAIT_STEPS,
         hard_reset: bool = False,
     ) -> None:
-        if isinstance(image_size, bool) or not isinstance(image_size, (int, np.integer)) or image_size < 8:
+        if not is_int(image_size, 8, numpy=True):
             raise ValueError(f"image_size: expected an int >= 8, got {image_size!r}")
-        if isinstance(wait_steps, bool) or not isinstance(wait_steps, (int, np.integer)) or wait_steps < 0:
+        if not is_int(wait_steps, 0, numpy=True):
             raise ValueError(f"wait_steps: expected an int >= 0, got {wait_steps!r}")
         cameras = dict(DEFAULT_CAMERAS if cameras is None else cameras)
         if not cameras:
@@ -338,7 +339,7 @@ class SimEnv:
         """
         if init_state is None:
             return None
-        if isinstance(init_state, (int, np.integer)) and not isinstance(init_state, bool):
+        if is_int(init_state, numpy=True):
             if self.init_states is None:
                 return None
             n = len(self.init_states)

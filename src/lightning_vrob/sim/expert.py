@@ -32,7 +32,6 @@ Example::
 
 from __future__ import annotations
 
-import math
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
@@ -40,6 +39,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from lightning_vrob._checks import is_int, is_real
 from lightning_vrob.sim._mujoco import mat_to_axis_angle, quat_xyzw_to_mat, rot_z
 from lightning_vrob.sim.envs import WAIT_ACTION, SimEnv
 from lightning_vrob.sim.grasp import Grasp, PickPlace, Scene, UnsupportedTaskError, plan_pick_place
@@ -148,11 +148,9 @@ class ExpertTolerances:
         for f in fields(self):
             value = getattr(self, f.name)
             if f.type in (int, "int"):
-                if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                if not is_int(value, 1):
                     raise ValueError(f"{f.name}: expected an int >= 1 (steps), got {value!r}")
-            elif (
-                isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0
-            ):
+            elif not is_real(value, 0, lo_open=True):
                 raise ValueError(f"{f.name}: expected a finite number > 0, got {value!r}")
 
 
@@ -557,22 +555,15 @@ def _noise_rng(
     action_noise: float, noise_seed: int | None, seed: int, init_state: int | np.ndarray
 ) -> np.random.Generator | None:
     """The generator of the injected action noise, or None for the clean expert."""
-    if (
-        isinstance(action_noise, bool)
-        or not isinstance(action_noise, (int, float, np.floating, np.integer))
-        or not math.isfinite(float(action_noise))
-        or action_noise < 0
-    ):
+    if not is_real(action_noise, 0, numpy=True):
         raise ValueError(f"action_noise: expected a finite number >= 0 (env action units), got {action_noise!r}")
-    if noise_seed is not None and (
-        isinstance(noise_seed, bool) or not isinstance(noise_seed, (int, np.integer)) or noise_seed < 0
-    ):
+    if noise_seed is not None and not is_int(noise_seed, 0, numpy=True):
         raise ValueError(f"noise_seed: expected None or an int >= 0, got {noise_seed!r}")
     if action_noise == 0:
         return None
     if noise_seed is not None:
         return np.random.default_rng(int(noise_seed))
-    if isinstance(init_state, (int, np.integer)) and not isinstance(init_state, bool):
+    if is_int(init_state, numpy=True):
         where = int(init_state)
     else:  # a flattened state: its bytes name it
         where = zlib.crc32(np.ascontiguousarray(init_state, dtype=np.float64).tobytes())
@@ -598,7 +589,7 @@ class ExpertReplayPolicy:
     """
 
     def __init__(self, actions: dict[str, np.ndarray], chunk: int = 8) -> None:
-        if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+        if not is_int(chunk, 1):
             raise ValueError(f"chunk: expected an int >= 1, got {chunk!r}")
         self.actions = {k: np.asarray(v, dtype=np.float64).reshape(-1, 7) for k, v in actions.items()}
         self.chunk = chunk

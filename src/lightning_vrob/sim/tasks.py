@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import ALL_LIBERO_SUITES
 from lightning_vrob.sim._render import ensure_gl_backend, patch_render_context_free
 
@@ -98,7 +99,7 @@ def _libero_benchmark(suite: str) -> Any:
 
 
 def _check_task_id(suite: str, task_id: int, n: int) -> int:
-    if isinstance(task_id, bool) or not isinstance(task_id, (int, np.integer)) or not 0 <= int(task_id) < n:
+    if not is_int(task_id, 0, n - 1, numpy=True):
         raise ValueError(f"task_id: expected an int in [0, {n}) for suite {suite!r}, got {task_id!r}")
     return int(task_id)
 
@@ -176,7 +177,7 @@ def register_suite(name: str, factory: SuiteFactory, *, num_tasks: int, describe
         raise ValueError(f"name: expected a non-empty str, got {name!r}")
     if name in ALL_LIBERO_SUITES:
         raise ValueError(f"name: {name!r} is a built-in LIBERO suite")
-    if isinstance(num_tasks, bool) or not isinstance(num_tasks, int) or num_tasks < 1:
+    if not is_int(num_tasks, 1):
         raise ValueError(f"num_tasks: expected an int >= 1, got {num_tasks!r}")
     _SUITE_FACTORIES[name] = (factory, num_tasks, describe)
 

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.data.sources.base import (
     DataFormatError,
     EpisodeInfo,
@@ -165,9 +166,7 @@ class HDF5Source(EpisodeSource):
         super().__init__()
         import h5py
 
-        if max_episodes is not None and (
-            isinstance(max_episodes, bool) or not isinstance(max_episodes, int) or max_episodes < 1
-        ):
+        if max_episodes is not None and not is_int(max_episodes, 1):
             raise ValueError(f"max_episodes: expected None or an int >= 1, got {max_episodes!r}")
 
         self.path = Path(path)

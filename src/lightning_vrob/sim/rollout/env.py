@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import is_shift
 from lightning_vrob.sim.rollout.records import EpisodeSpec
 
@@ -81,7 +82,7 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         from lightning_vrob._optional import require
 
         spaces = require("gymnasium.spaces", "sim", "the rollout env")
-        if isinstance(action_horizon, bool) or not isinstance(action_horizon, int) or action_horizon < 1:
+        if not is_int(action_horizon, 1):
             raise ValueError(f"action_horizon: expected an int >= 1, got {action_horizon!r}")
         self.image_size = int(image_size)
         self.action_horizon = action_horizon

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import parse_condition
 
 EpisodeKey = tuple[str, int, int, str, int, "int | None"]
@@ -45,13 +46,9 @@ class EpisodeSpec:
             raise ValueError(f"suite: expected a non-empty str, got {self.suite!r}")
         for name in ("task_id", "init_state", "seed"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            if not is_int(v, 0, numpy=True):
                 raise ValueError(f"{name}: expected an int >= 0, got {v!r}")
-        if self.severity is not None and (
-            isinstance(self.severity, bool)
-            or not isinstance(self.severity, (int, np.integer))
-            or not 1 <= self.severity <= 5
-        ):
+        if self.severity is not None and not is_int(self.severity, 1, 5, numpy=True):
             raise ValueError(f"severity: expected None or an int in 1..5, got {self.severity!r}")
         parse_condition(self.condition)
 

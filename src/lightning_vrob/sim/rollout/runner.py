@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import is_view_intervention
 from lightning_vrob.sim.rollout._worker import (
     Act,
@@ -39,7 +40,7 @@ from lightning_vrob.sim.rollout.records import (
 
 
 def _int_at_least(name: str, v: Any, lo: int) -> None:
-    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+    if not is_int(v, lo):
         raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
 
 

@@ -29,6 +29,7 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import SHIFT_AXES
 from lightning_vrob.sim._mujoco import model_snapshot, restore_snapshot
 
@@ -62,24 +63,20 @@ WRIST_IMAGE_KEY = "robot0_eye_in_hand_image"
 def check_severity(severity: int | None) -> int | None:
     if severity is None:
         return None
-    if (
-        isinstance(severity, bool)
-        or not isinstance(severity, (int, np.integer))
-        or int(severity) not in SEVERITY_LEVELS
-    ):
+    if not is_int(severity, numpy=True) or int(severity) not in SEVERITY_LEVELS:
         raise ValueError(f"`severity` must be None or one of {list(SEVERITY_LEVELS)}, got {severity!r}")
     return int(severity)
 
 
 def check_level(level: int, arg: str) -> int:
     """A severity level that must be given (1..5)."""
-    if isinstance(level, bool) or not isinstance(level, (int, np.integer)) or int(level) not in SEVERITY_LEVELS:
+    if not is_int(level, numpy=True) or int(level) not in SEVERITY_LEVELS:
         raise ValueError(f"`{arg}` must be one of {list(SEVERITY_LEVELS)}, got {level!r}")
     return int(level)
 
 
 def check_seed(seed: int) -> int:
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or int(seed) < 0:
+    if not is_int(seed, 0, numpy=True):
         raise ValueError(f"`seed` must be a non-negative int, got {seed!r}")
     return int(seed)
 

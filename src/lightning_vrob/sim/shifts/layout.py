@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.sim._mujoco import name2id, object_penetrations
 from lightning_vrob.sim.shifts.base import Shift, mujoco, register_shift, reset_controller, signed, to_jsonable, unwrap
 
@@ -44,7 +45,7 @@ class LayoutShift(Shift):
     def __init__(self, severity: int | None = None, seed: int = 0, settle_steps: int = 20, max_tries: int = 10) -> None:
         super().__init__(severity, seed)
         for arg, val in (("settle_steps", settle_steps), ("max_tries", max_tries)):
-            if isinstance(val, bool) or not isinstance(val, int) or val < (0 if arg == "settle_steps" else 1):
+            if not is_int(val, 0 if arg == "settle_steps" else 1):
                 raise ValueError(
                     f"`{arg}` must be a {'non-negative' if arg == 'settle_steps' else 'positive'} int, got {val!r}"
                 )

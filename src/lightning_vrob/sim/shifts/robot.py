@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 
+from lightning_vrob._checks import is_int
 from lightning_vrob.sim._mujoco import id2name, name2id, penetrating_pairs
 from lightning_vrob.sim.shifts.base import Shift, register_shift, reset_controller, signed, to_jsonable, unwrap
 
@@ -40,7 +41,7 @@ class RobotInitShift(Shift):
 
     def __init__(self, severity: int | None = None, seed: int = 0, max_tries: int = 10) -> None:
         super().__init__(severity, seed)
-        if isinstance(max_tries, bool) or not isinstance(max_tries, int) or max_tries < 1:
+        if not is_int(max_tries, 1):
             raise ValueError(f"`max_tries` must be a positive int, got {max_tries!r}")
         self.max_tries = max_tries
 
