@@ -30,8 +30,9 @@ Resumable across sessions and machines: results go to ``benchmarks/results/colla
 come; git ignores the checkpoints). A finished training run is skipped (an interrupted one resumes from
 ``last.ckpt``); every evaluation appends one JSON line per episode to ``<out>/<run>/eval/step=<S>/<part>.jsonl`` and
 skips the episodes already there; the sweep's choice is frozen in ``<out>/severity.json`` once the sweep is
-complete. On a fresh clone a finished run whose checkpoints still have episodes to roll out is trained again and
-must reproduce its recorded training log value for value before its episodes continue (:func:`rebuild`). After
+complete. The checkpoints that still have work are kept weights-only in ``<out>/stash`` (committed, ~2 MB each) and
+restored from there on a fresh clone; one that is lost anyway is rebuilt: its run is trained again and must
+reproduce its recorded training log value for value before its episodes continue (:func:`rebuild`). After
 every job the report (:func:`lightning_vrob.report.write_report`: Tables 1/3/7, McNemar against SFT, reliance maps,
 curves, probe-vs-rollout Spearman) is rebuilt in ``<out>/report`` and ``<out>/summary.json`` is rewritten
 atomically, with the remaining-time estimate.
@@ -312,12 +313,67 @@ def rebuild(run_: Run, p: Protocol, clock: Clock) -> None:
     print(f"[rebuild] {run_.key}: {dt:.0f} s; its log reproduces the recorded one ({n} values equal)", flush=True)
 
 
+# The stash: a weights-only copy (~2 MB: no optimiser state) of every finished run's checkpoint that still has
+# work (episodes to roll out, or an SFT->X run to start from it), kept in <out>/stash and committed with the
+# records, so the next session on a fresh machine continues on the very same policies without a rebuild. A
+# checkpoint leaves the stash once nothing needs it (git history keeps it).
+STASH_DIR = "stash"
+TRAINING_STATE = ("optimizer_states", "lr_schedulers", "loops", "callbacks")  # not needed to evaluate or start from
+
+
+def stash_file(p: Protocol, owner: Run, global_step: int) -> Path:
+    return p.out / STASH_DIR / owner.key / f"step={global_step}.pt"
+
+
+def pending_checkpoints(jobs: Sequence[Job], p: Protocol) -> dict[tuple[str, int], Run]:
+    """``(owner key, global step) -> owner`` of the finished runs' checkpoints that the remaining ``jobs`` need."""
+    need: dict[tuple[str, int], Run] = {}
+    for j in jobs:
+        s, e = remaining(j, p)
+        if e and j.kind in ("eval", "seen", "sweep", "final"):
+            owner, step = checkpoint_owner(j.run, p, j.step), j.step
+        elif s and j.run.parent is not None:
+            owner, step = j.run.parent, p.sft_steps
+        else:
+            continue
+        if trained(owner, p):
+            need[(owner.key, step)] = owner
+    return need
+
+
+def sync_stash(jobs: Sequence[Job], p: Protocol) -> list[Path]:
+    """Stash every pending checkpoint that exists here and drop the stashed ones nothing needs; returns the stash."""
+    import torch
+
+    need = pending_checkpoints(jobs, p)
+    for (_, step), owner in need.items():
+        src, dst = checkpoint(owner, p, step), stash_file(p, owner, step)
+        if src.is_file() and not dst.is_file():
+            ckpt = torch.load(src, map_location="cpu", weights_only=True)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            torch.save({k: v for k, v in ckpt.items() if k not in TRAINING_STATE}, dst.with_suffix(".tmp"))
+            os.replace(dst.with_suffix(".tmp"), dst)
+    keep = {stash_file(p, owner, step) for (_, step), owner in need.items()}
+    for f in sorted((p.out / STASH_DIR).glob("*/step=*.pt")):
+        if f not in keep:
+            f.unlink()
+    return sorted(f for f in keep if f.is_file())
+
+
 def ensure_checkpoint(run_: Run, p: Protocol, global_step: int, clock: Clock) -> Path:
-    """The checkpoint of ``run_`` at ``global_step``; a finished run whose checkpoints are missing is rebuilt first."""
+    """The checkpoint of ``run_`` at ``global_step``: restored from the stash, or (a finished run whose checkpoints
+    are missing) rebuilt."""
     ckpt = checkpoint(run_, p, global_step)
     if ckpt.is_file():
         return ckpt
     owner = checkpoint_owner(run_, p, global_step)
+    stashed = stash_file(p, owner, global_step)
+    if stashed.is_file():
+        ckpt.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(stashed, ckpt.with_suffix(".tmp"))
+        os.replace(ckpt.with_suffix(".tmp"), ckpt)
+        print(f"[stash] {owner.key} @{global_step}: checkpoint restored from {stashed}", flush=True)
+        return ckpt
     if not trained(owner, p):
         raise FileNotFoundError(f"{run_.key}: no checkpoint for global step {global_step} ({ckpt})")
     rebuild(owner, p, clock)
@@ -646,7 +702,8 @@ def rebuilds_needed(jobs: Sequence[Job], p: Protocol) -> list[Run]:
     need: list[Run] = []
 
     def add(owner: Run, global_step: int) -> None:
-        if trained(owner, p) and not checkpoint(owner, p, global_step).is_file() and owner not in need:
+        lost = not checkpoint(owner, p, global_step).is_file() and not stash_file(p, owner, global_step).is_file()
+        if trained(owner, p) and lost and owner not in need:
             if owner.parent is not None:
                 add(owner.parent, p.sft_steps)
             need.append(owner)
@@ -802,6 +859,7 @@ def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | N
     import torch
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    sync_stash(jobs, p)  # what an interrupted process left unstashed
     t_start, worked = time.perf_counter(), 0
     for i, job in enumerate(jobs):
         s, e = remaining(job, p)
@@ -817,6 +875,7 @@ def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | N
         progress = {"last_job": job.label, "jobs_done": done, "jobs": len(jobs), "elapsed_s": round(elapsed),
                     "left_s_estimate": round(left), "s_per_step": clock.s_per_step,
                     "s_per_episode": clock.s_per_episode, "clock": clock.state()}  # fmt: skip
+        sync_stash(jobs, p)
         report(p, runs, progress)
         print(f"[progress] {done}/{len(jobs)} jobs done ({job.label}); {elapsed / 60:.1f} min elapsed, ~{left / 60:.0f} min "
               f"left", flush=True)  # fmt: skip

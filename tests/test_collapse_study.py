@@ -160,6 +160,35 @@ def test_lost_checkpoints_of_finished_runs_are_planned_for_a_rebuild(study, tmp_
         study.ensure_checkpoint(runs["direct_at_s0"], p, p.steps, study.Clock())  # not trained: nothing to rebuild
 
 
+def test_the_stash_keeps_weights_only_copies_of_the_checkpoints_still_needed(study, tmp_path):
+    import torch
+
+    p = study.Protocol(out=tmp_path, tasks=(0,), init_states=(30,))
+    sft = study.Run("sft", 0)
+    jobs = [study.Job("train", sft), study.Job("eval", sft, p.steps, "views", ("clean",))]
+    (tmp_path / "sft_s0").mkdir()
+    (tmp_path / "sft_s0" / "summary.json").write_text("{}")  # trained
+    ckpt = study.checkpoint(sft, p, p.steps)
+    ckpt.parent.mkdir()
+    weights = {"w": torch.arange(4.0)}
+    torch.save({"state_dict": weights, "optimizer_states": [{"big": torch.zeros(1000)}], "global_step": 5000}, ckpt)
+    (stashed,) = study.sync_stash(jobs, p)
+    assert stashed == tmp_path / "stash" / "sft_s0" / "step=5000.pt"
+    kept = torch.load(stashed, weights_only=True)
+    assert set(kept) == {"state_dict", "global_step"} and torch.equal(kept["state_dict"]["w"], weights["w"])
+    ckpt.unlink()  # a fresh clone: restored from the stash, no rebuild
+    assert study.rebuilds_needed(jobs, p) == []
+    assert study.ensure_checkpoint(sft, p, p.steps, study.Clock()) == ckpt and ckpt.read_bytes() == stashed.read_bytes()
+    # once its episode is recorded nothing needs it: it leaves the stash
+    spec = study.episode_specs(p, ["clean"], p.init_states, None)[0]
+    row = {"suite": spec.suite, "task_id": spec.task_id, "init_state": spec.init_state, "condition": "clean",
+           "seed": spec.seed, "severity": None, "success": True, "steps": 5, "wall_s": 1.0, "error": ""}  # fmt: skip
+    path = study.eval_file(p, sft, p.steps, "views")
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(row) + "\n")
+    assert study.sync_stash(jobs, p) == [] and not stashed.exists()
+
+
 def test_sft_continuations_use_global_steps(study, tmp_path):
     p = study.Protocol(out=tmp_path)
     swap = next(r for r in study.all_runs(1) if r.key == "sft_swap_s0")
