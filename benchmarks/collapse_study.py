@@ -239,6 +239,70 @@ def checkpoint_owner(run_: Run, p: Protocol, global_step: int) -> Run:
     return run_.parent if run_.parent is not None and global_step == p.sft_steps else run_
 
 
+# ------------------------------------------------------------------------------------------------ data
+# "The same demos for every run" is checked, not assumed: demos are generated on each machine (they are ~650 MB, not
+# committed) and a generation on other code or another machine need not be bit-identical. The first training of a
+# study records a SHA-256 of every array of the demos it reads (per task file) in <out>/data.json; every later
+# training (new runs, rebuilds, other sessions) must read demos with the same fingerprint, or the study stops.
+_DATA_CHECKED: dict[Path, dict[str, str]] = {}
+
+
+def demo_paths(p: Protocol) -> list[Path]:
+    """The demo files every run trains on (generated first when the cache lacks them; data seed 0 for all runs)."""
+    from lightning_vrob.recipe.build import make_data, plan_data
+
+    cfg = recipe_configs(Run("sft", 0), p)
+    paths, _ = make_data(plan_data(cfg["data"], cfg["rollout"], cfg["train"].seed), cfg["data"], cfg["train"].seed)
+    return paths
+
+
+def fingerprint(paths: Sequence[Path], episodes: int | None) -> dict[str, str]:
+    """``file name -> SHA-256`` over every dataset (name and bytes) of the first ``episodes`` demos of each file."""
+    import hashlib
+
+    import h5py
+
+    out = {}
+    for path in paths:
+        h = hashlib.sha256()
+        with h5py.File(path, "r") as f:
+            demos = sorted(f["data"], key=lambda k: int(k.rsplit("_", 1)[-1]))[:episodes]
+            for demo in demos:
+                names: list[str] = []
+
+                def collect(name: str, obj: Any, names: list[str] = names) -> None:
+                    if isinstance(obj, h5py.Dataset):
+                        names.append(name)
+
+                f["data"][demo].visititems(collect)
+                for name in sorted(names):
+                    h.update(f"{demo}/{name}".encode())
+                    h.update(f["data"][demo][name][()].tobytes())
+        out[Path(path).name] = h.hexdigest()
+    return out
+
+
+def check_data(p: Protocol) -> dict[str, str]:
+    """Fingerprint the demos; record it on the study's first training, refuse a training on other demos."""
+    if p.out in _DATA_CHECKED:
+        return _DATA_CHECKED[p.out]
+    episodes = yaml.safe_load(PRESET.read_text())["data"].get("episodes_per_task")
+    got = fingerprint(demo_paths(p), episodes)
+    path = p.out / "data.json"
+    if path.is_file():
+        recorded = json.loads(path.read_text())["sha256"]
+        differ = sorted(k for k in set(recorded) | set(got) if recorded.get(k) != got.get(k))
+        if differ:
+            raise SystemExit(
+                f"{path}: the demos here are not the ones this study's runs trained on (differ: {', '.join(differ)}); "
+                "a new training would not see the same data. Restore that demo cache, or start a new --out"
+            )
+    else:
+        _write_json(path, {"episodes_per_task": episodes, "sha256": got})
+    _DATA_CHECKED[p.out] = got
+    return got
+
+
 # ------------------------------------------------------------------------------------------------ rebuilds
 # The study's durable state is its records (committed: run logs, per-episode JSON lines, the sweep's choice); its
 # checkpoints are not (git ignores *.ckpt: a few MB each, dozens of them). On a fresh clone a checkpoint that still
@@ -295,6 +359,7 @@ def rebuild(run_: Run, p: Protocol, clock: Clock) -> None:
     new_dir = scratch / run_.key
     if new_dir.exists():  # an interrupted rebuild: start over (its log must be one uninterrupted run)
         shutil.rmtree(new_dir)
+    check_data(p)
     cfg = recipe_configs(run_, p, output_dir=scratch)
     t0 = time.perf_counter()
     print(
@@ -623,6 +688,7 @@ def execute(job: Job, p: Protocol, clock: Clock) -> None:
 
         if job.run.parent is not None:  # its start: the parent's checkpoint at K (rebuilt if lost)
             ensure_checkpoint(job.run.parent, p, p.sft_steps, clock)
+        check_data(p)
         cfg = recipe_configs(job.run, p)
         t0 = time.perf_counter()
         print(f"[train] {job.run.key}: {cfg['train'].max_steps} steps", flush=True)

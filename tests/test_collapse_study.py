@@ -12,6 +12,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -189,6 +190,39 @@ def test_the_stash_keeps_weights_only_copies_of_the_checkpoints_still_needed(stu
     assert study.sync_stash(jobs, p) == [] and not stashed.exists()
 
 
+def _demo_file(path: Path, actions: list[np.ndarray]) -> Path:
+    import h5py
+
+    with h5py.File(path, "w") as f:
+        for i, a in enumerate(actions):
+            f.create_dataset(f"data/demo_{i}/actions", data=a)
+            f.create_dataset(f"data/demo_{i}/obs/agentview_rgb", data=np.full((len(a), 2, 2, 3), i, np.uint8))
+    return path
+
+
+def test_every_training_must_read_the_demos_the_study_recorded(study, tmp_path, monkeypatch):
+    rng = np.random.default_rng(0)
+    acts = [rng.normal(size=(5, 7)) for _ in range(3)]
+    a = _demo_file(tmp_path / "task_a_demo.hdf5", acts)
+    b = _demo_file(tmp_path / "task_b_demo.hdf5", acts[::-1])
+    fp = study.fingerprint([a, b], 2)
+    assert set(fp) == {a.name, b.name} and fp[a.name] != fp[b.name]
+    _demo_file(a, acts[:2] + [acts[2] + 1.0])  # a third demo that is not read does not count
+    assert study.fingerprint([a, b], 2) == fp and study.fingerprint([a], None)[a.name] != fp[a.name]
+
+    out = tmp_path / "study"
+    p = study.Protocol(out=out)
+    monkeypatch.setattr(study, "demo_paths", lambda p: [a, b])
+    monkeypatch.setattr(study, "_DATA_CHECKED", {})
+    first = study.check_data(p)  # the study's first training records what it reads
+    assert json.loads((out / "data.json").read_text())["sha256"] == first
+    changed = acts[:1] + [acts[1] * 1.0001, acts[2]]
+    _demo_file(a, changed)  # another machine's generation: a demo that differs in one array
+    monkeypatch.setattr(study, "_DATA_CHECKED", {})
+    with pytest.raises(SystemExit, match=r"not the ones this study's runs trained on \(differ: task_a_demo.hdf5\)"):
+        study.check_data(p)
+
+
 def test_sft_continuations_use_global_steps(study, tmp_path):
     p = study.Protocol(out=tmp_path)
     swap = next(r for r in study.all_runs(1) if r.key == "sft_swap_s0")
@@ -258,7 +292,9 @@ def test_quick_study_runs_every_stage(study, tmp_path, capsys):
     assert study.main(argv) == 0
     out = capsys.readouterr().out
     assert "[rebuild] sft_s0" in out and "reproduces the recorded one" in out and "[train]" not in out
-    assert sorted(final_path.read_text().splitlines()) == sorted(x.rstrip("\n") for x in lines)
+    # the same policy: the episode rolled out again ends as it did the first time (timings aside)
+    outcome = lambda rows: sorted((r["condition"], r["init_state"], r["success"], r["steps"]) for r in rows)  # noqa: E731
+    assert outcome(map(json.loads, final_path.read_text().splitlines())) == outcome(map(json.loads, lines))
     assert (quick / "sft_s0" / "checkpoints" / "step000300.ckpt").is_file()
     assert not (quick / study.REBUILD_DIR / "sft_s0").exists()
 
