@@ -198,8 +198,9 @@ def test_validation_errors() -> None:
         fgsm_rs(lambda v: v["third"].sum((1, 2, 3)), views, EPS)
     with pytest.raises(RuntimeError, match="does not require grad"):
         fgsm_rs(lambda v: v["third"].detach().sum(), views, EPS)
-    with pytest.raises(ValueError, match="loss_scale"):
-        fgsm_rs(net, views, EPS, loss_scale=0.0)
+    for bad in (0.0, True, float("inf")):  # a bool is not a scale (True would pass as 1)
+        with pytest.raises(ValueError, match="loss_scale: expected a finite number > 0"):
+            fgsm_rs(net, views, EPS, loss_scale=bad)
     assert resolve_target_views("both") == ("third", "wrist")
     assert resolve_eps({"third": 1, "wrist": 2, "x": 3}, ("wrist",)) == {"wrist": 2.0}
 

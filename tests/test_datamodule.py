@@ -230,6 +230,12 @@ def test_random_shift_argument_is_validated(suite: Path, bad: object) -> None:
         MultiViewDataModule(suite, random_shift=bad)
 
 
+@pytest.mark.parametrize("bad", [0, True, 2.0])
+def test_val_batch_size_is_validated(suite: Path, bad: object) -> None:
+    with pytest.raises(ValueError, match="val_batch_size: expected an int >= 1 or None"):
+        MultiViewDataModule(suite, val_batch_size=bad)
+
+
 class _RecordingPolicy(_TinyPolicy):
     """Records the views of every training and validation batch; draws ``global_draws`` global random numbers
     per step (as an attack would)."""

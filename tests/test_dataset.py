@@ -210,6 +210,8 @@ def test_missing_paths_and_bad_arguments(tmp_path: Path, one_file: Path) -> None
         MultiViewChunkDataset(one_file, normalization="minmax")
     with pytest.raises(ValueError, match="image_size"):
         MultiViewChunkDataset(one_file, image_size=(0, 4))
+    with pytest.raises(ValueError, match=r"image_size: expected an int or \(height, width\)"):
+        MultiViewChunkDataset(one_file, image_size=(True, 4))
 
 
 def test_missing_key_names_key_file_and_existing_keys(one_file: Path) -> None:

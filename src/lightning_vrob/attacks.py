@@ -32,7 +32,6 @@ Example:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping, Sequence
 from typing import Literal
 
@@ -294,7 +293,7 @@ def pgd(
     _check_norm(norm)
     if not is_int(steps, 1):
         raise ValueError(f"steps: expected an int >= 1, got {steps!r}")
-    if not isinstance(loss_scale, (int, float)) or not math.isfinite(loss_scale) or loss_scale <= 0:
+    if not is_real(loss_scale, 0, lo_open=True):
         raise ValueError(f"loss_scale: expected a finite number > 0, got {loss_scale!r}")
     targets = resolve_target_views(target_views, available=tuple(views))
     eps_v = resolve_eps(eps, targets)

@@ -212,7 +212,7 @@ class MultiViewDataModule(LightningDataModule):
                 raise ValueError(f"{name}: expected an int >= {lo}, got {value!r}")
         if max_episodes_per_file is not None and not is_int(max_episodes_per_file, 1):
             raise ValueError(f"max_episodes_per_file: expected None or an int >= 1, got {max_episodes_per_file!r}")
-        if val_batch_size is not None and (not isinstance(val_batch_size, int) or val_batch_size < 1):
+        if val_batch_size is not None and not is_int(val_batch_size, 1):
             raise ValueError(f"val_batch_size: expected an int >= 1 or None, got {val_batch_size!r}")
         if not is_int(chunk_len, 1):
             raise ValueError(f"chunk_len: expected an int >= 1, got {chunk_len!r}")

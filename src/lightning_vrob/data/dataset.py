@@ -64,7 +64,7 @@ def _to_hw(size: int | Sequence[int] | None, name: str = "image_size") -> tuple[
         return None
     if is_int(size):
         hw = (size, size)
-    elif isinstance(size, Sequence) and len(size) == 2 and all(isinstance(s, int) for s in size):
+    elif isinstance(size, Sequence) and len(size) == 2 and all(is_int(s) for s in size):
         hw = (int(size[0]), int(size[1]))
     else:
         raise ValueError(f"{name}: expected an int or (height, width), got {size!r}")
