@@ -144,8 +144,10 @@ def _blacked(view: str) -> tuple[tuple[str, Any], ...]:
 
 
 def control_runs() -> list[Run]:
-    return [Run("only_wrist", 0, swap=_blacked("third"), control="third"),
-            Run("only_third", 0, swap=_blacked("wrist"), control="wrist")]  # fmt: skip
+    return [
+        Run("only_wrist", 0, swap=_blacked("third"), control="third", attacked="none; third view black in training"),
+        Run("only_third", 0, swap=_blacked("wrist"), control="wrist", attacked="none; wrist view black in training"),
+    ]
 
 
 def all_runs(seeds: int) -> list[Run]:

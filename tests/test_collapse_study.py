@@ -112,7 +112,7 @@ def test_single_view_controls_black_out_one_view_on_every_training_step(study, t
         swap = study.recipe_configs(runs[key], p)["swap"]
         got = (swap.enabled, swap.prob, swap.mode, swap.views, swap.sample_prob)
         assert got == (True, 1.0, "dropout", blacked, 1.0)
-        assert runs[key].attacked == "none" and runs[key].parent is None
+        assert runs[key].attacked == f"none; {blacked} view black in training" and runs[key].parent is None
         (job,) = [j for j in study.plan(p, [runs[key]]) if j.kind == "eval"]  # its own input only
         assert job.conditions == (f"blackout_{blacked}",) and study.remaining(job, p) == (0, 40)
 
