@@ -21,6 +21,9 @@ points):
   sft_swap     SFT K steps -> View Swap 25 % N-K     sft_at       SFT K -> Fast-AT 2/255
   sft_atswap   SFT K -> AT 75 % / Swap 25 %          at_third     Fast-AT 2/255 on the third view only
   at_wrist     Fast-AT 2/255 on the wrist view only  direct_at4   Fast-AT l_inf 4/255 (second budget)
+  only_wrist   SFT, third view black on every step   only_third   SFT, wrist view black on every step
+               (single-view controls, right after seed 0's first three: their last checkpoint under the matching
+               black-out only, i.e. what one view alone can do for a policy trained to use it)
 
 SFT->X runs start from the matching seed's SFT checkpoint at step K (weights; a fresh optimiser and schedule over
 N-K steps) and are reported in global steps (K + their own); their first checkpoint *is* the SFT checkpoint, so its
