@@ -1,4 +1,5 @@
-"""One mj_forward per physics substep (``sim._physics``): the same states and frames, half the forwards."""
+"""One forward computation per physics substep (``sim._physics``): the same states and frames, a third of the
+forward computations."""
 
 from __future__ import annotations
 
@@ -23,17 +24,19 @@ def env():
 
 
 @pytest.fixture
-def forwards(monkeypatch):
-    """Counts ``mujoco.mj_forward`` calls (robosuite's ``MjSim.forward`` looks it up at call time)."""
-    calls = [0]
-    original = mujoco.mj_forward
+def calls(monkeypatch):
+    """Counts ``mujoco.mj_forward`` / ``mj_step`` / ``mj_step1`` / ``mj_step2`` calls (robosuite's ``MjSim`` and
+    ``sim._physics`` look them up at call time)."""
+    counts = dict.fromkeys(("mj_forward", "mj_step", "mj_step1", "mj_step2"), 0)
+    for name in counts:
+        original = getattr(mujoco, name)
 
-    def counting(*args):
-        calls[0] += 1
-        return original(*args)
+        def counting(*args, _name=name, _original=original):
+            counts[_name] += 1
+            return _original(*args)
 
-    monkeypatch.setattr(mujoco, "mj_forward", counting)
-    return calls
+        monkeypatch.setattr(mujoco, name, counting)
+    return counts
 
 
 def _rollout(env, single_forward: bool, shift=None):
@@ -57,20 +60,48 @@ def test_states_and_frames_are_identical_with_one_forward(env, axis):
         assert np.array_equal(plain_frames[view], fast_frames[view]), view
 
 
-def test_half_the_forwards_and_plain_robosuite_outside_the_step(env, forwards):
+def test_one_forward_computation_per_substep_and_plain_robosuite_outside_the_step(env, calls):
     substeps = int(round(env.raw_env.control_timestep / env.raw_env.model_timestep))
     env.reset(30)
     per_step = {}
     for single in (False, True):
         env.single_forward = single
-        before = forwards[0]
+        before = dict(calls)
         env.step(np.zeros(7))
-        per_step[single] = forwards[0] - before
-    assert per_step == {False: 2 * substeps, True: substeps}
+        per_step[single] = {k: v - before[k] for k, v in calls.items() if v - before[k]}
+    # plain: the loop's forward, the controller's forward and mj_step (a third forward inside) per substep
+    assert per_step == {
+        False: {"mj_forward": 2 * substeps, "mj_step": substeps},
+        True: {"mj_step1": substeps, "mj_step2": substeps},
+    }
     # outside a step the controller is robosuite's own: a pending update forwards
     controller = env.raw_env.robots[0].controller
     assert getattr(env.sim, "_vrob_forward_state", None) is None
+    assert "forward" not in vars(env.sim) and "step" not in vars(env.sim)  # the step's wrappers are gone
     controller.new_update = True
-    before = forwards[0]
+    before = calls["mj_forward"]
     controller.update()
-    assert forwards[0] == before + 1
+    assert calls["mj_forward"] == before + 1
+
+
+def test_a_state_edited_inside_the_step_falls_back_to_the_full_step(env, calls, monkeypatch):
+    """Code between the loop's forward and ``sim.step`` that moves the state: ``mj_step1``'s results are stale, so
+    the step is robosuite's full ``mj_step`` (and the result equals the plain path's)."""
+    raw = env.raw_env
+    original = type(raw)._pre_action
+
+    def nudging(self, action, policy_step=False):
+        self.sim.data.qvel[0] += 1e-3
+        return original(self, action, policy_step)
+
+    monkeypatch.setattr(type(raw), "_pre_action", nudging)
+    results = {}
+    for single in (False, True):
+        env.single_forward = single
+        env.reset(30, seed=3)
+        before = dict(calls)
+        env.step(np.full(7, 0.3))
+        results[single] = np.concatenate([env.sim.data.qpos, env.sim.data.qvel])
+        if single:
+            assert calls["mj_step2"] == before["mj_step2"] and calls["mj_step"] > before["mj_step"]
+    assert np.array_equal(results[False], results[True])

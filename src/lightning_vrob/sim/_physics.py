@@ -1,25 +1,30 @@
-"""One ``mj_forward`` per physics substep instead of two, with trajectories unchanged bit for bit.
+"""One forward computation per physics substep instead of three, with trajectories unchanged bit for bit.
 
 robosuite 1.4's step loop runs, for each of the 25 physics substeps of a 20 Hz control step::
 
-    sim.forward()                 # base.step: kinematics of the current state
+    sim.forward()                 # base.step: mj_forward on the current state
     _pre_action(...)              # robot.control -> controller.update() -> sim.forward() again, same state
-    sim.step()                    # mj_step: its own forward, then integration
+    sim.step()                    # mj_step: mj_forward a third time (new ctrl), then integration
 
-The controller's ``update`` recomputes what the line before it has just computed: nothing between the two calls
-changes ``qpos``, ``qvel`` or the mocap poses, and the controller reads only quantities of those (site poses,
-Jacobians, the mass matrix). On the LIBERO scenes that second forward was ~16 % of a step
-(``benchmarks/env_step_profile.py``). No library offers a way to drop it, hence this hand-written guard:
+The controller reads only position- and velocity-stage quantities (site poses and velocities, Jacobians, the mass
+matrix and its factor, ``qfrc_bias``) and writes ``ctrl``; nothing between the three computations changes ``qpos``,
+``qvel`` or the mocap poses. MuJoCo splits ``mj_step`` for exactly this case: ``mj_step1`` (position and velocity
+stages) before the controller sets ``ctrl``, ``mj_step2`` (actuation, acceleration, constraints, integration)
+after, "the same as mj_step" for the Euler integrator the LIBERO scenes use. On the LIBERO scenes the forwards are
+most of a step (``benchmarks/env_step_profile.py``). No library offers a way to do this inside robosuite's loop,
+hence this hand-written guard, active only inside :func:`single_forward_step`:
 
-- :func:`single_forward_step` runs one ``env.step`` with ``sim.forward`` wrapped so that it records the state it
-  ran on;
+- the loop's ``sim.forward()`` runs ``mj_step1`` and records the state it ran on;
 - the patched ``Controller.update`` (:func:`patch_controller_update`, idempotent, process-wide) skips its
-  ``sim.forward()`` only inside such a step and only when the state still equals the recorded one; everywhere
-  else (resets, ``force=True``, a state edited in between, user code stepping robosuite itself) it is robosuite's
-  own ``update``.
+  ``sim.forward()`` when the state still equals the recorded one; everywhere else (resets, ``force=True``, a state
+  edited in between, user code stepping robosuite itself) it is robosuite's own ``update``;
+- ``sim.step()`` runs ``mj_step2`` when the state is still the one ``mj_step1`` ran on, else the full ``mj_step``;
+  any other ``sim.forward()`` in the step is a full ``mj_forward``, and a ``mj_step1`` left without its
+  ``mj_step2`` at the end of the step is completed by one, so the data after the step is what robosuite leaves.
 
-``mj_forward`` does not write ``qacc_warmstart`` (only ``mj_step`` does), so ``mj_step`` sees the same inputs
-either way: ``tests/test_sim_physics.py`` checks states and frames are identical with the guard on and off.
+``mj_forward`` does not write ``qacc_warmstart`` (only the integration does), so ``mj_step2`` sees the same inputs
+as ``mj_step`` would: ``tests/test_sim_physics.py`` checks states and frames are identical with the guard on and
+off, over clean and shifted scenes, and counts the forward computations.
 """
 
 from __future__ import annotations
@@ -79,26 +84,49 @@ def _no_forward() -> None:
 
 
 def single_forward_step(raw_env: Any, action: np.ndarray) -> Any:
-    """``raw_env.step(action)`` with the controller's repeated forward skipped (see the module docstring).
+    """``raw_env.step(action)`` with one forward computation per substep (see the module docstring).
 
     Returns:
         What ``raw_env.step`` returns.
     """
+    import mujoco
+
     patch_controller_update()
     sim = raw_env.sim
-    before = sim.__dict__.get("forward")  # someone else's wrapper, kept underneath and put back
-    own = sim.forward
+    model, data = sim.model._model, sim.data._data
+    if model.opt.integrator != mujoco.mjtIntegrator.mjINT_EULER:  # mj_step1/2 equal mj_step only for Euler
+        return raw_env.step(action)
+    before = {k: sim.__dict__.get(k) for k in ("forward", "step")}  # someone else's wrappers, put back after
+    own_forward, own_step = sim.forward, sim.step
+    pending = [False]  # an mj_step1 whose mj_step2 has not run
 
     def forward() -> None:
-        own()
+        if pending[0]:  # a second forward on the substep's state: complete it, as robosuite's forward would
+            own_forward()
+            pending[0] = False
+            return
+        mujoco.mj_step1(model, data)
         setattr(sim, _KEY, _state(sim.data))
+        pending[0] = True
 
-    sim.forward = forward
+    def step(*args: Any, **kwargs: Any) -> None:
+        recorded = getattr(sim, _KEY, None)
+        if pending[0] and recorded is not None and _same_state(sim.data, recorded):
+            mujoco.mj_step2(model, data)
+        else:
+            own_step(*args, **kwargs)
+        pending[0] = False
+        setattr(sim, _KEY, None)
+
+    sim.forward, sim.step = forward, step
     try:
         return raw_env.step(action)
     finally:
-        if before is None:
-            del sim.forward
-        else:
-            sim.forward = before
+        for k, v in before.items():
+            if v is None:
+                delattr(sim, k)
+            else:
+                setattr(sim, k, v)
+        if pending[0]:
+            own_forward()
         setattr(sim, _KEY, None)

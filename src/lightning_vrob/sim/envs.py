@@ -145,8 +145,9 @@ class SimEnv:
         fast_render: MSAA and reflections off.
         frustum_cull: leave geoms the camera cannot see out of each frame's scene (same pixels, less vertex work:
             ``sim._render.out_of_view_geoms``; ``benchmarks/sim_speedups.py``). Settable after construction.
-        single_forward: skip the robosuite controller's second ``mj_forward`` of each physics substep (same
-            states bit for bit, ``sim._physics``; ``benchmarks/sim_speedups.py``). Settable after construction.
+        single_forward: one forward computation per physics substep instead of robosuite's three (``mj_step1``
+            before the controller, ``mj_step2`` after; same states bit for bit, ``sim._physics``;
+            ``benchmarks/sim_speedups.py``). Settable after construction.
         wait_steps: default number of no-op steps after a reset.
         hard_reset: rebuild the env (model from XML, sim, controllers, render context) at every reset, as LIBERO's
             default ``hard_reset=True`` does; False (default) reuses the model (``sim.reset()``, ~0.3 s instead of
