@@ -33,7 +33,7 @@ Resumable across sessions and machines: results go to ``benchmarks/results/colla
 come; git ignores the checkpoints). A finished training run is skipped (an interrupted one resumes from
 ``last.ckpt``); every evaluation appends one JSON line per episode to ``<out>/<run>/eval/step=<S>/<part>.jsonl`` and
 skips the episodes already there; the sweep's choice is frozen in ``<out>/severity.json`` once the sweep is
-complete. The checkpoints that still have work are kept weights-only in ``<out>/stash`` (committed, ~2 MB each) and
+complete. The checkpoints that still have work are kept weights-only in ``<out>/stash`` (committed, 1.9 MB each) and
 restored from there on a fresh clone; one that is lost anyway is rebuilt: its run is trained again and must
 reproduce its recorded training log value for value before its episodes continue (:func:`rebuild`). After
 every job the report (:func:`lightning_vrob.report.write_report`: Tables 1/3/7, McNemar against SFT, reliance maps,
@@ -383,16 +383,43 @@ def rebuild(run_: Run, p: Protocol, clock: Clock) -> None:
     print(f"[rebuild] {run_.key}: {dt:.0f} s; its log reproduces the recorded one ({n} values equal)", flush=True)
 
 
-# The stash: a weights-only copy (~2 MB: no optimiser state) of every finished run's checkpoint that still has
-# work (episodes to roll out, or an SFT->X run to start from it), kept in <out>/stash and committed with the
-# records, so the next session on a fresh machine continues on the very same policies without a rebuild. A
-# checkpoint leaves the stash once nothing needs it (git history keeps it).
+# The stash: a weights-only copy (no optimiser state; lzma-compressed, 1.9 MB for the preset's policy: the
+# repository keeps files under 2 MB) of every finished run's checkpoint that still has work (episodes to roll
+# out, or an SFT->X run to start from it), kept in <out>/stash and committed with the records, so the next session
+# on a fresh machine continues on the very same policies without a rebuild. Lossless: the restored checkpoint
+# holds the same tensors bit for bit. A checkpoint leaves the stash once nothing needs it (git history keeps it).
 STASH_DIR = "stash"
 TRAINING_STATE = ("optimizer_states", "lr_schedulers", "loops", "callbacks")  # not needed to evaluate or start from
 
 
 def stash_file(p: Protocol, owner: Run, global_step: int) -> Path:
-    return p.out / STASH_DIR / owner.key / f"step={global_step}.pt"
+    return p.out / STASH_DIR / owner.key / f"step={global_step}.pt.xz"
+
+
+def write_stash(ckpt: Path, dst: Path) -> None:
+    """``dst``: ``ckpt`` without its training state, as ``torch.save`` bytes compressed with lzma (atomic)."""
+    import io
+    import lzma
+
+    import torch
+
+    state = torch.load(ckpt, map_location="cpu", weights_only=True)
+    buf = io.BytesIO()
+    torch.save({k: v for k, v in state.items() if k not in TRAINING_STATE}, buf)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(dst.name + ".tmp")
+    tmp.write_bytes(lzma.compress(buf.getvalue(), preset=9))
+    os.replace(tmp, dst)
+
+
+def restore_stash(stashed: Path, ckpt: Path) -> None:
+    """Write the checkpoint a stash file holds to ``ckpt`` (atomic)."""
+    import lzma
+
+    ckpt.parent.mkdir(parents=True, exist_ok=True)
+    tmp = ckpt.with_name(ckpt.name + ".tmp")
+    tmp.write_bytes(lzma.decompress(stashed.read_bytes()))
+    os.replace(tmp, ckpt)
 
 
 def pending_checkpoints(jobs: Sequence[Job], p: Protocol) -> dict[tuple[str, int], Run]:
@@ -413,18 +440,13 @@ def pending_checkpoints(jobs: Sequence[Job], p: Protocol) -> dict[tuple[str, int
 
 def sync_stash(jobs: Sequence[Job], p: Protocol) -> list[Path]:
     """Stash every pending checkpoint that exists here and drop the stashed ones nothing needs; returns the stash."""
-    import torch
-
     need = pending_checkpoints(jobs, p)
     for (_, step), owner in need.items():
         src, dst = checkpoint(owner, p, step), stash_file(p, owner, step)
         if src.is_file() and not dst.is_file():
-            ckpt = torch.load(src, map_location="cpu", weights_only=True)
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            torch.save({k: v for k, v in ckpt.items() if k not in TRAINING_STATE}, dst.with_suffix(".tmp"))
-            os.replace(dst.with_suffix(".tmp"), dst)
+            write_stash(src, dst)
     keep = {stash_file(p, owner, step) for (_, step), owner in need.items()}
-    for f in sorted((p.out / STASH_DIR).glob("*/step=*.pt")):
+    for f in sorted((p.out / STASH_DIR).glob("*/step=*")):  # what nothing needs (or an older format)
         if f not in keep:
             f.unlink()
     return sorted(f for f in keep if f.is_file())
@@ -439,9 +461,7 @@ def ensure_checkpoint(run_: Run, p: Protocol, global_step: int, clock: Clock) ->
     owner = checkpoint_owner(run_, p, global_step)
     stashed = stash_file(p, owner, global_step)
     if stashed.is_file():
-        ckpt.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(stashed, ckpt.with_suffix(".tmp"))
-        os.replace(ckpt.with_suffix(".tmp"), ckpt)
+        restore_stash(stashed, ckpt)
         print(f"[stash] {owner.key} @{global_step}: checkpoint restored from {stashed}", flush=True)
         return ckpt
     if not trained(owner, p):

@@ -173,13 +173,17 @@ def test_the_stash_keeps_weights_only_copies_of_the_checkpoints_still_needed(stu
     ckpt.parent.mkdir()
     weights = {"w": torch.arange(4.0)}
     torch.save({"state_dict": weights, "optimizer_states": [{"big": torch.zeros(1000)}], "global_step": 5000}, ckpt)
+    stale = tmp_path / "stash" / "sft_s0" / "step=4000.pt.xz"  # a leftover nothing needs
+    stale.parent.mkdir(parents=True)
+    stale.write_bytes(b"")
     (stashed,) = study.sync_stash(jobs, p)
-    assert stashed == tmp_path / "stash" / "sft_s0" / "step=5000.pt"
-    kept = torch.load(stashed, weights_only=True)
-    assert set(kept) == {"state_dict", "global_step"} and torch.equal(kept["state_dict"]["w"], weights["w"])
+    assert stashed == tmp_path / "stash" / "sft_s0" / "step=5000.pt.xz" and not stale.exists()
+    assert stashed.stat().st_size < ckpt.stat().st_size
     ckpt.unlink()  # a fresh clone: restored from the stash, no rebuild
     assert study.rebuilds_needed(jobs, p) == []
-    assert study.ensure_checkpoint(sft, p, p.steps, study.Clock()) == ckpt and ckpt.read_bytes() == stashed.read_bytes()
+    assert study.ensure_checkpoint(sft, p, p.steps, study.Clock()) == ckpt
+    kept = torch.load(ckpt, weights_only=True)
+    assert set(kept) == {"state_dict", "global_step"} and torch.equal(kept["state_dict"]["w"], weights["w"])
     # once its episode is recorded nothing needs it: it leaves the stash
     spec = study.episode_specs(p, ["clean"], p.init_states, None)[0]
     row = {"suite": spec.suite, "task_id": spec.task_id, "init_state": spec.init_state, "condition": "clean",
