@@ -306,6 +306,37 @@ def test_cpu_presets_train_a_few_steps(capsys, tmp_path, preset):
     assert "val/probe/grad_share_third" in out["metrics"] and "train/loss" in Path(out["metrics_csv"]).read_text()
 
 
+@pytest.mark.slow
+def test_a_resumed_run_keeps_the_csv_rows_it_logged_before(capsys, tmp_path):
+    """Lightning's CSV writer deletes metrics.csv when it starts; a run resumed in its own folder keeps its rows."""
+    import csv
+
+    def train(max_steps: int, *extra: str) -> Path:
+        out = CLI(
+            _recipe_main(),
+            as_positional=False,
+            args=[
+                "--config", "recipes/configs/cpu_policy.yaml", "--data.source", "synthetic",
+                "--data.episodes_per_task", "6", "--data.cache_dir", str(tmp_path / "cache"),
+                "--train.output_dir", str(tmp_path / "runs"), "--train.max_steps", str(max_steps),
+                "--train.val_every_n_steps", "2", "--train.checkpoint_every_n_steps", "2", "--rollout.enabled", "false",
+                "--probe.enabled", "false", "--train.log_every_n_steps", "1", *extra,
+            ],
+        )  # fmt: skip
+        capsys.readouterr()
+        return Path(out["metrics_csv"])
+
+    def rows(path: Path) -> list[tuple[int, str]]:
+        with path.open(newline="") as fh:
+            return [(int(r["step"]), r["train/loss"]) for r in csv.DictReader(fh) if r.get("train/loss")]
+
+    first = rows(train(4))
+    assert [s for s, _ in first] == [0, 1, 2, 3]
+    resumed = rows(train(8, "--train.ckpt_path", "last"))
+    assert [s for s, _ in resumed] == list(range(8))  # every step once: the first part's rows, then the new ones
+    assert resumed[:4] == first
+
+
 def test_generated_demos_read_episodes_per_task_even_when_the_cache_holds_more(tmp_path):
     from lightning_vrob.data import write_synthetic_libero_hdf5
     from lightning_vrob.recipe.build import build_datamodule

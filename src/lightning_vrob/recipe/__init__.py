@@ -25,6 +25,7 @@ from lightning_vrob.recipe.build import (
     build_callbacks,
     build_datamodule,
     build_loggers,
+    checkpoint_step,
     heldout_init_states,
     load_init_weights,
     make_data,
@@ -171,11 +172,11 @@ def run(
     if train.init_from:
         load_init_weights(module, train.init_from)
     callbacks = build_callbacks(at, swap, probe, rollout, train, run_dir, eval_inits)
-    trainer = _trainer(train, data, run_dir, callbacks, build_loggers(train, run_dir))
     ckpt_path = train.ckpt_path
     if ckpt_path == "last":
         last = run_dir / "checkpoints" / "last.ckpt"
         ckpt_path = str(last) if last.exists() else None
+    trainer = _trainer(train, data, run_dir, callbacks, build_loggers(train, run_dir, checkpoint_step(ckpt_path)))
     t_fit = time.perf_counter()
     trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if torch.is_tensor(v) and v.numel() == 1}

@@ -395,14 +395,60 @@ def build_callbacks(
     return cbs
 
 
-def build_loggers(train: TrainConfig, run_dir: Path) -> list[Any]:
-    """The Lightning loggers named by ``train.loggers`` (CSV under ``run_dir/csv``, TensorBoard, W&B offline)."""
+def resumed_csv_logger(run_dir: Path, resume_step: int | None) -> Any:
+    """A ``CSVLogger`` under ``run_dir/csv`` that, when a run resumes from a checkpoint at global step
+    ``resume_step``, keeps the rows its earlier part logged before that step.
+
+    Lightning's CSV writer deletes an existing ``metrics.csv`` when it starts (a fresh run in the same folder must not
+    append to an old one; Lightning-AI/pytorch-lightning#19446), so resuming a run in its own folder would lose every
+    row logged before the resume. No option turns that off; this subclass takes the rows logged before the
+    checkpoint's step (those after it are logged again by the resumed run) just before the writer starts, writes
+    them back and gives the writer their header, so it appends as usual.
+    """
+    import csv
+
     from lightning.pytorch.loggers import CSVLogger
 
+    class _ResumedCSVLogger(CSVLogger):
+        @property
+        def experiment(self) -> Any:
+            if self._experiment is not None or resume_step is None:
+                return super().experiment
+            path = Path(self.log_dir) / "metrics.csv"
+            header: list[str] = []
+            kept: list[dict[str, str]] = []
+            if path.is_file():
+                with path.open(newline="") as fh:
+                    reader = csv.DictReader(fh)
+                    header = list(reader.fieldnames or [])
+                    kept = [r for r in reader if r.get("step", "").isdigit() and int(r["step"]) < resume_step]
+            exp = super().experiment  # deletes metrics.csv (rank zero)
+            if header and kept and hasattr(exp, "metrics_keys"):
+                with path.open("w", newline="") as fh:
+                    writer = csv.DictWriter(fh, fieldnames=header)
+                    writer.writeheader()
+                    writer.writerows(kept)
+                exp.metrics_keys = header
+            return exp
+
+    return _ResumedCSVLogger(run_dir, name="", version="csv")
+
+
+def checkpoint_step(path: str | os.PathLike | None) -> int | None:
+    """The global step a Lightning checkpoint was saved at (None: no checkpoint)."""
+    if path is None:
+        return None
+    return int(torch.load(resolve_path(path), map_location="cpu", weights_only=True, mmap=True).get("global_step", 0))
+
+
+def build_loggers(train: TrainConfig, run_dir: Path, resume_step: int | None = None) -> list[Any]:
+    """The Lightning loggers named by ``train.loggers`` (CSV under ``run_dir/csv``, TensorBoard, W&B offline).
+
+    ``resume_step``: the global step of the checkpoint the run resumes from; the CSV log keeps its earlier rows."""
     loggers: list[Any] = []
     for name in train.loggers:
         if name == "csv":
-            loggers.append(CSVLogger(run_dir, name="", version="csv"))
+            loggers.append(resumed_csv_logger(run_dir, resume_step))
         elif name == "tensorboard":
             from lightning_vrob._optional import require
 
