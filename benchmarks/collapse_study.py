@@ -799,12 +799,8 @@ def rebuilds_needed(jobs: Sequence[Job], p: Protocol) -> list[Run]:
                 add(owner.parent, p.sft_steps)
             need.append(owner)
 
-    for j in jobs:
-        s, e = remaining(j, p)
-        if e and j.kind in ("eval", "seen", "sweep", "final"):
-            add(checkpoint_owner(j.run, p, j.step), j.step)
-        elif s and j.run.parent is not None:  # an SFT->X run still to train starts from its parent's checkpoint
-            add(j.run.parent, p.sft_steps)
+    for (_, step), owner in pending_checkpoints(jobs, p).items():
+        add(owner, step)
     return need
 
 
