@@ -189,8 +189,12 @@ def test_hanging_worker_is_killed_after_the_timeout():
 def test_interrupt_keeps_finished_records_and_resume_runs_the_rest(tmp_path):
     specs = _line_specs(tasks=(0, 1, 2), inits=(0, 1, 2))
     path = tmp_path / "r.jsonl"
+    # Every episode here needs one policy call, and a call batches one or two of the 2 workers' episodes: 9
+    # episodes take 5 to 9 calls, depending on how the workers' timing batches them. Call 4 always happens, and
+    # before it at least one episode has finished (a worker's second call follows its first episode's record)
+    # and at most 6 have: the bounds asserted below hold on any machine. (Call 8 did not happen on CI's.)
     with pytest.raises(KeyboardInterrupt):
-        _line_run(LinePolicy(bad_call=8, failure="interrupt"), specs, results_path=path)
+        _line_run(LinePolicy(bad_call=4, failure="interrupt"), specs, results_path=path)
     first = path.read_text().splitlines()
     assert 0 < len(first) < len(specs)
     policy = LinePolicy()
