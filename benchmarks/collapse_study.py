@@ -52,6 +52,7 @@ import dataclasses
 import json
 import os
 import shutil
+import subprocess
 import sys
 import time
 import typing
@@ -756,6 +757,50 @@ def execute(job: Job, p: Protocol, clock: Clock) -> None:
         raise ValueError(f"job kind: unknown {job.kind!r}")
 
 
+# Paired training: a training run uses one core (the preset's small CNN, one thread, no data workers), so on a machine
+# with two or more cores the next independent training runs beside it in a second process. Each process trains
+# single-threaded exactly as it would alone (the quick test rebuilds a partner run in-process and finds its log equal
+# value for value), so pairing changes when a run is trained, never what it learns. Rollouts are not paired: their
+# workers already use every core.
+def partner_for(jobs: Sequence[Job], i: int, p: Protocol) -> Job | None:
+    """The first training after ``jobs[i]`` that can run beside it: not trained yet, and its start (the parent's
+    checkpoint at K, for an SFT->X run) already here or in the stash (a partner never rebuilds)."""
+    for j in jobs[i + 1 :]:
+        if j.kind != "train" or j.run == jobs[i].run or trained(j.run, p):
+            continue
+        parent = j.run.parent
+        if parent is not None and not (
+            trained(parent, p)
+            and (checkpoint(parent, p, p.sft_steps).is_file() or stash_file(p, parent, p.sft_steps).is_file())
+        ):
+            continue
+        return j
+    return None
+
+
+def train_pair(job: Job, partner: Job, p: Protocol, clock: Clock, argv: Sequence[str]) -> None:
+    """Train ``job`` here and ``partner`` in a second process (``--train-one``) at the same time."""
+    check_data(p)  # demos generated (if missing) and checked once, before two processes read them
+    steps = remaining(job, p)[0] + remaining(partner, p)[0]
+    cmd = [sys.executable, str(Path(__file__).resolve()), *argv, "--train-one", partner.run.key]
+    print(f"[train] {partner.run.key}: in a second process, beside {job.run.key}", flush=True)
+    t0 = time.perf_counter()
+    child = subprocess.Popen(cmd)
+    try:
+        execute(job, p, Clock())  # the pair's wall time is what the estimate needs (below)
+    except BaseException:
+        child.terminate()  # the partner resumes from its last checkpoint when the study runs again
+        child.wait()
+        raise
+    rc = child.wait()
+    if rc != 0:
+        raise RuntimeError(f"train {partner.run.key} (the second process beside {job.run.key}) exited with code {rc}")
+    dt = time.perf_counter() - t0
+    clock.train_s += dt
+    clock.train_steps += steps
+    print(f"[train] {job.run.key} + {partner.run.key}: {steps} steps in {dt:.0f} s", flush=True)
+
+
 def is_done(job: Job, p: Protocol) -> bool:
     """Nothing left of ``job`` (a copy job: its episodes are in place)."""
     if job.kind == "copy":
@@ -899,6 +944,10 @@ def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace
     ap.add_argument("--max-jobs", type=int, default=None, help="stop after this many jobs that did work")
     ap.add_argument("--plan", action="store_true", help="print the jobs, what is left and the estimate; run nothing")
     ap.add_argument("--report", action="store_true", help="only rebuild the report and summary.json")
+    ap.add_argument("--parallel-train", type=int, choices=(1, 2), default=2 if (os.cpu_count() or 1) >= 2 else 1,
+                    help="trainings at a time (2: the next independent training runs beside the current one in a "
+                         "second process; each trains single-threaded either way). Default: 2 with >= 2 cores")  # fmt: skip
+    ap.add_argument("--train-one", metavar="RUN", default=None, help=argparse.SUPPRESS)  # the second process
     a = ap.parse_args(argv)
     kw: dict[str, Any] = dict(
         out=a.out if a.out is not None else DEFAULT_OUT, steps=a.steps, sft_steps=a.sft_steps, ckpt_every=a.ckpt_every, eval_steps=tuple(a.eval_steps),
@@ -918,6 +967,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace
 
 
 def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     p, a = parse_args(argv)
     runs = all_runs(p.seeds)
     if a.quick:
@@ -946,13 +996,23 @@ def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | N
     import torch
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    if a.train_one is not None:  # the second process of a paired training: that run's training only
+        one = next((j for j in jobs if j.kind == "train" and j.run.key == a.train_one), None)
+        if one is None:
+            raise SystemExit(f"--train-one: {a.train_one!r} is not a training run of this plan")
+        execute(one, p, Clock())
+        return 0
     sync_stash(jobs, p)  # what an interrupted process left unstashed
     t_start, worked = time.perf_counter(), 0
     for i, job in enumerate(jobs):
         s, e = remaining(job, p)
         if not (s or e) and job.kind not in ("copy", "sweep"):
             continue
-        execute(job, p, clock)
+        partner = partner_for(jobs, i, p) if job.kind == "train" and a.parallel_train > 1 else None
+        if partner is not None:
+            train_pair(job, partner, p, clock, argv)
+        else:
+            execute(job, p, clock)
         worked += 1
         if on_job is not None:
             on_job(job)

@@ -105,6 +105,30 @@ def test_plan_finishes_the_main_comparison_first(study, tmp_path):
     assert only.index("sweep sft_s0 @5000 sweep") < only.index("final sft_swap_s0 @5000 final")
 
 
+def test_a_training_is_paired_with_the_next_one_that_can_start(study, tmp_path):
+    p = study.Protocol(out=tmp_path, seeds=2)
+    jobs = study.plan(p, study.all_runs(2))
+    at = {j.label: i for i, j in enumerate(jobs)}
+    partner = lambda label: getattr(study.partner_for(jobs, at[label], p), "label", None)  # noqa: E731
+    assert partner("train sft_s0") == "train direct_at_s0"
+    # an SFT->X run starts from its parent's checkpoint at K: never beside a parent still training
+    assert partner("train direct_at_s0") == "train only_wrist_s0"
+    sft = study.Run("sft", 0)
+    (tmp_path / "sft_s0").mkdir()
+    (tmp_path / "sft_s0" / "summary.json").write_text("{}")  # trained, but its checkpoint at K is gone ...
+    assert partner("train direct_at_s0") == "train only_wrist_s0"  # ... and a partner never rebuilds one
+    study.stash_file(p, sft, p.sft_steps).parent.mkdir(parents=True)
+    study.stash_file(p, sft, p.sft_steps).write_bytes(b"")  # in the stash: it can start
+    assert partner("train direct_at_s0") == "train sft_swap_s0"
+    for key in ("only_wrist_s0", "only_third_s0", "sft_s1", "direct_at_s1", "sft_swap_s0"):
+        (tmp_path / key).mkdir()
+        (tmp_path / key / "summary.json").write_text("{}")
+    assert partner("train direct_at_s0") == "train sft_at_s0"  # sft_swap_s1's parent sft_s1 has no checkpoint
+    assert study.partner_for(jobs, at["train direct_at4_s0"], p) is None  # the last training: alone
+    with pytest.raises(SystemExit, match="--train-one: 'sft_s9' is not a training run of this plan"):
+        study.main(["--out", str(tmp_path), "--train-one", "sft_s9"])
+
+
 def test_single_view_controls_black_out_one_view_on_every_training_step(study, tmp_path):
     p = study.Protocol(out=tmp_path)
     runs = {r.key: r for r in study.all_runs(1)}
@@ -262,13 +286,14 @@ def test_unknown_run_key_is_refused(study, tmp_path):
 def test_quick_study_runs_every_stage(study, tmp_path, capsys):
     out = tmp_path / "study"
     kinds: list[str] = []
-    argv = ["--quick", "--out", str(out), "--only", "sft_s0", "sft_swap_s0"]  # direct_at: covered elsewhere
+    argv = ["--quick", "--out", str(out), "--only", "sft_s0", "direct_at_s0", "sft_swap_s0"]
     assert study.main(argv, on_job=lambda j: kinds.append(j.kind)) == 0
+    assert "[train] direct_at_s0: in a second process, beside sft_s0" in capsys.readouterr().out  # paired
     quick = tmp_path / "study_quick"
     assert {"train", "eval", "copy", "seen", "sweep", "final"} <= set(kinds)
     summary = json.loads((quick / "summary.json").read_text())
     assert summary["protocol"]["steps"] == 300 and set(summary["severity"]) == set(study.SHIFT_AXES)
-    for key in ("sft_s0", "sft_swap_s0"):
+    for key in ("sft_s0", "direct_at_s0", "sft_swap_s0"):
         views = (quick / key / "eval" / "step=300" / "views.jsonl").read_text().splitlines()
         assert len(views) == len(study.CHECKPOINT_CONDITIONS)
         final = [json.loads(r) for r in (quick / key / "eval" / "step=300" / "final.jsonl").read_text().splitlines()]
@@ -286,21 +311,23 @@ def test_quick_study_runs_every_stage(study, tmp_path, capsys):
     kinds.clear()
     assert study.main(argv, on_job=lambda j: kinds.append(j.kind)) == 0
     assert "[train]" not in capsys.readouterr().out and set(kinds) <= {"copy", "sweep"}
-    # a fresh clone: the records came with it, the checkpoints (git-ignored) did not. The SFT run's last final
-    # episode is still to do: the run is trained again, reproduces its log, and only that episode is rolled out
-    for ckpt in (quick / "sft_s0" / "checkpoints").glob("*.ckpt"):
+    # a fresh clone: the records came with it, the checkpoints (git-ignored) did not. Direct AT's last final episode
+    # is still to do: the run is trained again, reproduces its log, and only that episode is rolled out. Direct AT
+    # was trained in the second process beside SFT; the rebuild trains it alone, in this one: the same log value
+    # for value, so pairing changes nothing a run learns
+    for ckpt in (quick / "direct_at_s0" / "checkpoints").glob("*.ckpt"):
         ckpt.unlink()
-    final_path = quick / "sft_s0" / "eval" / "step=300" / "final.jsonl"
+    final_path = quick / "direct_at_s0" / "eval" / "step=300" / "final.jsonl"
     lines = final_path.read_text().splitlines(keepends=True)
     final_path.write_text("".join(lines[:-1]))
     assert study.main(argv) == 0
     out = capsys.readouterr().out
-    assert "[rebuild] sft_s0" in out and "reproduces the recorded one" in out and "[train]" not in out
+    assert "[rebuild] direct_at_s0" in out and "reproduces the recorded one" in out and "[train]" not in out
     # the same policy: the episode rolled out again ends as it did the first time (timings aside)
     outcome = lambda rows: sorted((r["condition"], r["init_state"], r["success"], r["steps"]) for r in rows)  # noqa: E731
     assert outcome(map(json.loads, final_path.read_text().splitlines())) == outcome(map(json.loads, lines))
-    assert (quick / "sft_s0" / "checkpoints" / "step000300.ckpt").is_file()
-    assert not (quick / study.REBUILD_DIR / "sft_s0").exists()
+    assert (quick / "direct_at_s0" / "checkpoints" / "step000300.ckpt").is_file()
+    assert not (quick / study.REBUILD_DIR / "direct_at_s0").exists()
 
 
 def test_episodes_without_an_outcome_are_run_again(study, tmp_path):
