@@ -49,6 +49,15 @@ from lightning_vrob.backbones.cnn import SmallCNNBackbone, check_fusion_sizes, i
 from lightning_vrob.backbones.registry import register_backbone
 from lightning_vrob.batch import VIEW_NAMES
 
+if __name__ == "__main__":
+    # `python -m lightning_vrob.backbones.mobilenet` runs this file twice: importing the package (the line above)
+    # already ran it as `lightning_vrob.backbones.mobilenet`, which registered the backbone; going on here, as
+    # `__main__`, would register a second MobileNetBackbone class under the same name and fail. Hand over to the
+    # package's copy instead, so the command and `import` see one module.
+    from lightning_vrob.backbones.mobilenet import main as _package_main
+
+    sys.exit(_package_main())
+
 MOBILENET_V2_FILE = "mobilenet_v2-b0353104.pth"
 """torchvision's file name of the ImageNet MobileNetV2 weights (``IMAGENET1K_V1``, top-1 71.878%)."""
 
@@ -589,7 +598,3 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     print(path)
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
