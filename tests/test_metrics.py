@@ -256,3 +256,36 @@ def test_plots_write_png(tmp_path):
         plot_curves([], tmp_path / "x.png")
     with pytest.raises(ValueError, match=r"history\[0\]: expected keys 'step' and 'rates'"):
         plot_curves([{"step": 1}], tmp_path / "x.png")
+
+
+def test_clustered_paired_test_is_mcnemar_with_one_episode_per_cluster():
+    for a, b in [([1] * 10 + [0] * 2 + [1] * 5, [0] * 10 + [1] * 2 + [1] * 5), ([1, 0, 1, 1, 0], [0, 1, 0, 1, 0])]:
+        r = M.clustered_paired_test(a, b, list(range(len(a))))
+        assert r["p_value"] == pytest.approx(M.mcnemar_exact(a, b)["p_value"])
+        assert r["diff"] == pytest.approx((sum(a) - sum(b)) / len(a)) and r["clusters"] == len(a)
+
+
+def test_clustered_paired_test_counts_clusters_not_episodes():
+    # d per cluster = (2, 0, 1): of the 4 sign patterns of (2, 1), +-3 are as extreme as the observed +3
+    r = M.clustered_paired_test([1, 1, 1, 0, 1, 1], [0, 0, 1, 0, 0, 1], ["s1", "s1", "s2", "s2", "s3", "s3"])
+    assert (r["n"], r["clusters"], r["diff"], r["p_value"]) == (6.0, 3.0, 0.5, 0.5)
+    assert 0.0 <= r["lo"] <= 0.5 <= r["hi"] <= 1.0
+    # the same 18 discordant episodes, three per start state: McNemar counts 18, the start states only 6
+    a, b, c = [True] * 18, [False] * 18, [i // 3 for i in range(18)]
+    assert M.clustered_paired_test(a, b, c)["p_value"] == pytest.approx(2 * 0.5**6)
+    assert M.mcnemar_exact(a, b)["p_value"] == pytest.approx(2 * 0.5**18)
+    same = M.clustered_paired_test([1, 0, 1], [1, 0, 1], [0, 0, 1])
+    assert (same["diff"], same["lo"], same["hi"], same["p_value"]) == (0.0, 0.0, 0.0, 1.0)
+    one = M.clustered_paired_test([1, 1, 0], [0, 0, 0], ["x", "x", "y"])  # +d and -d: nothing to tell apart
+    assert one["p_value"] == 1.0 and one["diff"] == pytest.approx(2 / 3)
+
+
+def test_clustered_paired_test_rejects_bad_input():
+    with pytest.raises(ValueError, match=r"a, b, clusters: .* got 2, 2 and 1"):
+        M.clustered_paired_test([1, 0], [0, 0], [0])
+    with pytest.raises(ValueError, match=r"a, b, clusters: .* got 0, 0 and 0"):
+        M.clustered_paired_test([], [], [])
+    with pytest.raises(ValueError, match=r"confidence: expected a value in \(0, 1\), got 1.0"):
+        M.clustered_paired_test([1], [0], [0], confidence=1.0)
+    with pytest.raises(ValueError, match=r"resamples: expected an int >= 1, got 0"):
+        M.clustered_paired_test([1], [0], [0], resamples=0)

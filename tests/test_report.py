@@ -519,6 +519,27 @@ def test_paired_mcnemar_against_the_baseline(study: list) -> None:
     assert mcnemar_table(study, "sft").attrs["n"]["direct_at"]["Original"] == 19
 
 
+
+def test_total_with_start_states_as_the_unit(study: list, tmp_path: Path) -> None:
+    from lightning_vrob.report import clustered_table, write_report
+
+    t = clustered_table(study, "sft")
+    assert list(t.index) == [("direct_at", "Total"), ("third_at", "Total"), ("wrist_at", "Total")]
+    row = t.loc[("direct_at", "Total")]
+    # camera: start states 5-14 direct_at-only, noise: 10-17; per start state d = 0 x5, 1 x5, 2 x5, 1 x3, 0 x2:
+    # 13 start states differ, all one way, so the exact sign-flip p is 2 * 0.5**13, not McNemar's 2 * 0.5**18
+    assert row["diff"] == pytest.approx(100 * 18 / 40) and row["clusters"] == 20 and row["n"] == 40
+    assert row["p_value"] == pytest.approx(2 * 0.5**13)
+    lo, hi = t.attrs["lo"][("direct_at", "Total")]["diff"], t.attrs["hi"][("direct_at", "Total")]["diff"]
+    assert 0 < lo < 45 < hi <= 100
+    assert t.loc[("third_at", "Total"), "n"] == 0 and pd.isna(t.loc[("third_at", "Total"), "p_value"])
+    md = to_markdown(t)
+    assert "| direct_at | Total |" in md and "start state (suite, task, init state) as the unit" in md
+    written = write_report(study, tmp_path / "rep", baseline="sft", plots=False, resamples=200)
+    csv = pd.read_csv(written["clustered.csv"])
+    assert list(csv.columns) == ["run", "cell", "step", "diff", "p_value", "clusters", "n", "lo_diff", "hi_diff"]
+    assert csv.loc[0, "step"] == 300 and "## Total vs sft, start states as the unit" in written["table.md"].read_text()
+
 def test_attack_placement_table(study: list) -> None:
     from lightning_vrob.report import placement_table
 

@@ -14,7 +14,8 @@ Closed-loop quantities (from rollouts):
   either_sufficient``). Lightning loggers take numbers only, so it is logged as ``val/view/regime`` with
   the code :data:`REGIME_CODES` (``0 both_needed, 1 wrist_dominant, 2 third_dominant, 3 either_sufficient``);
 - uncertainty: :func:`wilson_interval`, :func:`collapse_index_interval` (paired bootstrap over episodes,
-  paired by :func:`paired_blackout_successes`), :func:`mcnemar_exact` (two policies on the same episodes).
+  paired by :func:`paired_blackout_successes`), :func:`mcnemar_exact` (two policies on the same episodes),
+  :func:`clustered_paired_test` (the same when episodes share start states, e.g. LIBERO-Plus Total).
 
 Offline quantities (from the probe set, paper Appendix C): :func:`paired_stats` of the per-view
 one-step-attack loss increases (mean difference, paired t-statistic, fraction third > wrist), computed
@@ -58,6 +59,7 @@ from lightning_vrob.metrics.success import (
     POOLED,
     SuccessRate,
     SuccessStat,
+    clustered_paired_test,
     episode_crashed,
     episode_record,
     episode_success,
@@ -82,6 +84,7 @@ __all__ = [
     "PairedStats",
     "SuccessRate",
     "SuccessStat",
+    "clustered_paired_test",
     "collapse_index",
     "collapse_index_interval",
     "episode_crashed",

@@ -345,3 +345,94 @@ def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> dict[str, float]:
 
         p = float(binomtest(b10, b01 + b10, 0.5).pvalue)
     return {"n": float(len(a)), "b01": float(b01), "b10": float(b10), "p_value": p}
+
+
+def clustered_paired_test(
+    a: Sequence[bool],
+    b: Sequence[bool],
+    clusters: Sequence[Any],
+    *,
+    confidence: float = 0.95,
+    resamples: int = 100_000,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Two policies' successes on the same episodes when the episodes come in clusters that are not independent.
+
+    A pooled cell such as LIBERO-Plus Total runs every start state under each of the seven shifts, so its
+    episodes share start states and :func:`mcnemar_exact`, which counts each one as independent, is optimistic.
+    Here the start state (any hashable cluster label) is the unit: with ``d_c`` = successes of ``a`` minus those
+    of ``b`` in cluster ``c``, the two policies being exchangeable on every cluster makes the sign of each
+    ``d_c`` a fair coin, which gives a two-sided sign-flip permutation test of ``sum(d_c)``
+    (``scipy.stats.permutation_test``, ``permutation_type="samples"``: exact when the clusters with ``d_c != 0``
+    have at most ``resamples`` sign patterns, else that many Monte Carlo draws). The interval is a percentile
+    bootstrap over clusters of the pooled rate difference (``scipy.stats.bootstrap``, paired). With one episode
+    per cluster the test is the exact McNemar test.
+
+    Args:
+        a: successes of the first policy (the run), one per episode.
+        b: successes of the second (the baseline) on the same episodes, in the same order.
+        clusters: each episode's cluster label (e.g. ``(suite, task_id, init_state)``).
+        confidence: of the interval.
+        resamples: permutation draws (when not exact) and bootstrap resamples.
+        seed: of both.
+
+    Returns:
+        ``{"n", "clusters", "diff", "lo", "hi", "p_value"}``: episodes, clusters, pooled rate of ``a`` minus that
+        of ``b``, its interval, the two-sided p-value (1 when no cluster differs).
+
+    Raises:
+        ValueError: the sequences are empty or differ in length, ``confidence`` is not in (0, 1), ``resamples``
+            is below 1.
+
+    Example:
+        >>> r = clustered_paired_test([1, 1, 1, 0, 1, 1], [0, 0, 1, 0, 0, 1], ["s1", "s1", "s2", "s2", "s3", "s3"])
+        >>> r["clusters"], r["diff"], r["p_value"]  # d = (2, 0, 1): sign patterns as extreme as +3: +-3 of 4
+        (3.0, 0.5, 0.5)
+    """
+    if len(a) != len(b) or len(a) != len(clusters) or len(a) == 0:
+        raise ValueError(
+            f"a, b, clusters: expected three non-empty sequences of equal length, got {len(a)}, {len(b)} and "
+            f"{len(clusters)}"
+        )
+    if not 0.0 < float(confidence) < 1.0:
+        raise ValueError(f"confidence: expected a value in (0, 1), got {confidence!r}")
+    if not isinstance(resamples, int) or isinstance(resamples, bool) or resamples < 1:
+        raise ValueError(f"resamples: expected an int >= 1, got {resamples!r}")
+    import numpy as np
+    from scipy.stats import bootstrap, permutation_test
+
+    index: dict[Any, int] = {}
+    labels = np.array([index.setdefault(c, len(index)) for c in clusters])
+    diff = np.bincount(labels, weights=np.asarray(a, float) - np.asarray(b, float), minlength=len(index))
+    size = np.bincount(labels, minlength=len(index)).astype(float)
+    out = {"n": float(len(a)), "clusters": float(len(index)), "diff": float(diff.sum() / size.sum())}
+    differing = diff[diff != 0]
+    if differing.size == 0:
+        return {**out, "lo": 0.0, "hi": 0.0, "p_value": 1.0}
+    rng = np.random.default_rng(seed)
+    if differing.size == 1:  # +d and -d are equally extreme (scipy needs two observations)
+        p = 1.0
+    else:
+        p = permutation_test(
+            (differing,),
+            lambda d, axis: d.sum(axis=axis),
+            permutation_type="samples",
+            vectorized=True,
+            n_resamples=resamples,
+            rng=rng,
+        ).pvalue
+    if len(index) == 1:  # one cluster: nothing to resample
+        lo = hi = out["diff"]
+    else:
+        ci = bootstrap(
+            (diff, size),
+            lambda d, m, axis: d.sum(axis=axis) / m.sum(axis=axis),
+            paired=True,
+            vectorized=True,
+            n_resamples=resamples,
+            confidence_level=float(confidence),
+            method="percentile",
+            rng=rng,
+        ).confidence_interval
+        lo, hi = float(ci.low), float(ci.high)
+    return {**out, "lo": lo, "hi": hi, "p_value": min(1.0, float(p))}

@@ -12,8 +12,8 @@ From one or more run directories (:mod:`lightning_vrob.report.loading` says what
   with its paired-bootstrap interval, the regime;
 - Table 7, :func:`placement_table`: runs grouped by the views their adversarial training attacked, every
   checkpoint;
-- against a baseline run: :func:`delta_table` (percentage points) and :func:`mcnemar_table` (exact McNemar
-  p-values on the episodes both evaluated);
+- against a baseline run: :func:`delta_table` (percentage points), :func:`mcnemar_table` (exact McNemar
+  p-values on the episodes both evaluated) and :func:`clustered_table` (Total with start states as the unit);
 - the offline probe against the closed-loop reliance ``(S(blackout_wrist) - S(blackout_third)) / S(clean)``
   over all checkpoints of all runs: :func:`probe_rollout_points`, :func:`probe_rollout_correlation`
   (Spearman, Fisher-z interval, n);
@@ -53,6 +53,7 @@ from lightning_vrob.report.tables import (
     COLUMN_CONDITIONS,
     PLACEMENT_ORDER,
     TABLE_COLUMNS,
+    clustered_table,
     delta_table,
     intervention_columns,
     intervention_rates,
@@ -74,6 +75,7 @@ __all__ = [
     "RunData",
     "build_parser",
     "build_tables",
+    "clustered_table",
     "collapse_cell",
     "curve_keys",
     "curve_metrics",

@@ -17,7 +17,14 @@ from lightning_vrob.report.curves import curve_keys, histories, reliance_inputs
 from lightning_vrob.report.loading import RunData
 from lightning_vrob.report.markdown import to_markdown
 from lightning_vrob.report.probe import PROBE_METRICS, probe_rollout_correlation, probe_rollout_points
-from lightning_vrob.report.tables import delta_table, intervention_table, mcnemar_table, placement_table, success_table
+from lightning_vrob.report.tables import (
+    clustered_table,
+    delta_table,
+    intervention_table,
+    mcnemar_table,
+    placement_table,
+    success_table,
+)
 
 __all__ = ["ReportTables", "build_tables", "render_markdown", "write_report"]
 
@@ -37,6 +44,8 @@ class ReportTables:
         baseline: the baseline run name, or None.
         deltas: Table 1 minus the baseline (with ``baseline``).
         pvalues: exact McNemar p-values of Table 1's columns against the baseline (with ``baseline``).
+        clustered: Total against the baseline with start states as the unit
+            (:func:`~lightning_vrob.report.tables.clustered_table`, with ``baseline``).
         intervention_deltas: Table 3 minus the baseline.
         intervention_pvalues: McNemar p-values of Table 3's success columns.
         notes: what loading skipped or assumed, per run.
@@ -50,6 +59,7 @@ class ReportTables:
     baseline: str | None = None
     deltas: pd.DataFrame | None = None
     pvalues: pd.DataFrame | None = None
+    clustered: pd.DataFrame | None = None
     intervention_deltas: pd.DataFrame | None = None
     intervention_pvalues: pd.DataFrame | None = None
     notes: list[str] = dataclasses.field(default_factory=list)
@@ -61,6 +71,7 @@ class ReportTables:
             ("## Success rates (%)", self.success),
             (f"## Δ vs {b} (pp)", self.deltas),
             (f"## Paired tests vs {b} (exact McNemar p)", self.pvalues),
+            (f"## Total vs {b}, start states as the unit", self.clustered),
             ("## View interventions", self.interventions if not self.interventions.empty else None),
             (f"## View interventions, Δ vs {b} (pp)", self.intervention_deltas),
             (f"## View interventions, paired tests vs {b} (exact McNemar p)", self.intervention_pvalues),
@@ -148,6 +159,7 @@ def build_tables(
     if baseline is not None:
         out.deltas = delta_table(success, baseline)
         out.pvalues = mcnemar_table(runs, baseline, step)
+        out.clustered = clustered_table(runs, baseline, step)
         if not inter.empty:
             out.intervention_deltas = delta_table(inter, baseline)
             rate_cols = [c for c in inter.columns if c not in ("collapse_index", "regime")]
@@ -195,7 +207,8 @@ def write_report(
 
     Files: ``table.md`` (every table and the notes); ``table.csv`` (Table 1: rates in %, ``step``,
     ``n_``/``lo_``/``hi_``/``crashed_<column>``); with ``baseline``: ``deltas.csv`` and ``pvalues.csv`` (exact
-    McNemar, with ``n_``/``b01_``/``b10_``), and for Table 3 ``interventions_deltas.csv``,
+    McNemar, with ``n_``/``b01_``/``b10_``), ``clustered.csv`` (Total with start states as the unit: ``diff``
+    in pp with ``lo_diff``/``hi_diff``, ``p_value``, ``clusters``, ``n``), and for Table 3 ``interventions_deltas.csv``,
     ``interventions_pvalues.csv``; ``interventions.csv`` (Table 3) when any run has view interventions;
     ``placement.csv`` (Table 7); ``probe_rollout.csv`` and ``probe_correlation.csv`` when a checkpoint has both;
     plots unless ``plots=False``: ``reliance_map.png`` (all runs), ``maps/<run>.png`` (one per run with view
@@ -228,6 +241,7 @@ def write_report(
     put("table.csv", t.success)
     put("deltas.csv", t.deltas, raw=True)
     put("pvalues.csv", t.pvalues)
+    put("clustered.csv", t.clustered)
     put("interventions.csv", t.interventions)
     put("interventions_deltas.csv", t.intervention_deltas, raw=True)
     put("interventions_pvalues.csv", t.intervention_pvalues)

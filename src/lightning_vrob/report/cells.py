@@ -21,6 +21,7 @@ import pandas as pd
 from lightning_vrob.metrics import (
     POOLED,
     SuccessStat,
+    clustered_paired_test,
     collapse_index,
     collapse_index_interval,
     mcnemar_exact,
@@ -30,7 +31,20 @@ from lightning_vrob.metrics import (
 )
 from lightning_vrob.report.loading import EPISODE_KEY
 
-__all__ = ["CollapseCell", "collapse_cell", "condition_rates", "mcnemar_cell", "paired_runs", "pooled_cell"]
+__all__ = [
+    "CLUSTER_KEY",
+    "CollapseCell",
+    "clustered_cell",
+    "collapse_cell",
+    "condition_rates",
+    "mcnemar_cell",
+    "paired_runs",
+    "pooled_cell",
+]
+
+CLUSTER_KEY: tuple[str, ...] = ("suite", "task_id", "init_state")
+"""Fields of :data:`~lightning_vrob.report.loading.EPISODE_KEY` that name a start state: the episodes of one start
+state under different conditions form a cluster in :func:`clustered_cell`."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,3 +146,21 @@ def mcnemar_cell(run_df: pd.DataFrame, base_df: pd.DataFrame, conditions: Sequen
     if not keys:
         return {"n": 0.0, "b01": math.nan, "b10": math.nan, "p_value": math.nan}
     return mcnemar_exact(a, b)
+
+
+def clustered_cell(
+    run_df: pd.DataFrame, base_df: pd.DataFrame, conditions: Sequence[str], *, resamples: int = 100_000, seed: int = 0
+) -> dict[str, float]:
+    """A run against a baseline on their common episodes of ``conditions``, start states as clusters.
+
+    Returns:
+        :func:`lightning_vrob.metrics.clustered_paired_test` of ``a`` = the run, ``b`` = the baseline, clusters
+        :data:`CLUSTER_KEY`: ``{"n", "clusters", "diff", "lo", "hi", "p_value"}`` (rates as fractions); ``n`` 0
+        and the rest nan when no episode is common.
+    """
+    (a, b), keys = paired_runs([run_df, base_df], conditions)
+    if not keys:
+        return {"n": 0.0, "clusters": 0.0, "diff": math.nan, "lo": math.nan, "hi": math.nan, "p_value": math.nan}
+    where = [1 + EPISODE_KEY.index(f) for f in CLUSTER_KEY]  # keys are (condition, *EPISODE_KEY)
+    clusters = [tuple(k[i] for i in where) for k in keys]
+    return clustered_paired_test(a, b, clusters, resamples=resamples, seed=seed)

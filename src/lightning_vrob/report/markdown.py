@@ -69,6 +69,14 @@ def _footnote(df: pd.DataFrame) -> str:
             "(same condition, suite, task, init state, seed): two-sided p-value and n paired episodes; "
             f"{_DASH}: no common episode."
         )
+    if kind == "clustered":
+        return (
+            f"Pooled cells against {df.attrs.get('baseline')!r} with the start state (suite, task, init state) as "
+            "the unit, since the axes pooled in Total share start states: diff = run - baseline (pp) with its 95 % "
+            "percentile-bootstrap interval over start states, two-sided sign-flip permutation p-value over start "
+            "states (exact up to 100,000 sign patterns, else Monte Carlo), clusters = start states, n = paired "
+            "episodes."
+        )
     if kind not in _HEADS:
         return ""
     if kind != "success":

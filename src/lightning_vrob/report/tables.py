@@ -6,7 +6,8 @@
 - :func:`placement_table`: Table 7 (runs grouped by the views their adversarial training attacked, every
   evaluated checkpoint: clean, wrist black-out, third black-out);
 - :func:`delta_table`: differences against a baseline run (percentage points);
-- :func:`mcnemar_table`: exact McNemar p-values of every run against a baseline on their common episodes.
+- :func:`mcnemar_table`: exact McNemar p-values of every run against a baseline on their common episodes;
+- :func:`clustered_table`: the pooled columns (Total) against a baseline with start states as clusters.
 
 Rates count completed episodes (:class:`lightning_vrob.metrics.SuccessStat`, as the evaluation callback
 logs them): an episode recorded with an ``error`` (policy error, worker death) has no outcome, is left out of
@@ -26,13 +27,21 @@ import pandas as pd
 
 from lightning_vrob.conditions import SHIFT_AXES, VIEW_NAMES, parse_condition
 from lightning_vrob.metrics import DEFAULT_SUFFICIENT_RATIO, SuccessStat, regime
-from lightning_vrob.report.cells import CollapseCell, collapse_cell, condition_rates, mcnemar_cell, pooled_cell
+from lightning_vrob.report.cells import (
+    CollapseCell,
+    clustered_cell,
+    collapse_cell,
+    condition_rates,
+    mcnemar_cell,
+    pooled_cell,
+)
 from lightning_vrob.report.loading import RunData
 
 __all__ = [
     "COLUMN_CONDITIONS",
     "PLACEMENT_ORDER",
     "TABLE_COLUMNS",
+    "clustered_table",
     "delta_table",
     "intervention_columns",
     "intervention_rates",
@@ -358,5 +367,69 @@ def mcnemar_table(
         rows[run.name] = row
     out = pd.DataFrame.from_dict(rows, orient="index", columns=list(cols)).astype(float)
     out.index.name = "run"
+    out.attrs = attrs
+    return out
+
+
+def clustered_table(
+    runs: Sequence[RunData],
+    baseline: str,
+    step: int | None = None,
+    columns: Mapping[str, Sequence[str]] | None = None,
+    *,
+    resamples: int = 100_000,
+) -> pd.DataFrame:
+    """Pooled cells of every run against ``baseline`` with the start state as the unit of the test.
+
+    Total pools the seven LIBERO-Plus axes over the same start states, so its episodes are not independent and
+    :func:`mcnemar_table`'s Total p-value is optimistic; here each cell goes through
+    :func:`lightning_vrob.report.cells.clustered_cell` (sign-flip permutation test over start states and a
+    bootstrap interval of the difference).
+
+    Args:
+        runs: loaded runs, the baseline among them.
+        baseline: name of the baseline run.
+        step: checkpoint for every run (None: each run's latest).
+        columns: ``cell -> conditions`` (default: the success-table columns that pool several conditions, i.e.
+            Total).
+        resamples: permutation draws (when not exact) and bootstrap resamples.
+
+    Returns:
+        One row per (non-baseline run, cell): ``diff`` (run - baseline, pp), ``p_value``, ``clusters`` (start
+        states) and ``n`` (paired episodes); ``attrs["lo"]``/``attrs["hi"]`` hold the interval of ``diff``,
+        ``attrs["kind"] = "clustered"``.
+
+    Raises:
+        ValueError: ``baseline`` is not a run name, or ``step`` is missing in a run.
+    """
+    names = [r.name for r in runs]
+    if baseline not in names:
+        raise ValueError(f"baseline: no run named {baseline!r}; the runs are {names}")
+    if columns is None:
+        cols = {c: conds for c, conds in COLUMN_CONDITIONS.items() if len(conds) > 1}
+    else:
+        cols = {str(k): tuple(v) for k, v in columns.items()}
+    base_df, _ = runs[names.index(baseline)].select(step)
+    rows: dict[tuple[str, str], dict[str, float]] = {}
+    attrs: dict[str, Any] = {"kind": "clustered", "baseline": baseline, "step": {}, "lo": {}, "hi": {}}
+    attrs["digits"] = {"diff": 1, "clusters": 0, "n": 0}
+    for run in runs:
+        if run.name == baseline:
+            continue
+        df, used = run.select(step)
+        for col, conds in cols.items():
+            res = clustered_cell(df, base_df, conds, resamples=resamples)
+            key = (run.name, col)
+            attrs["step"][key] = used
+            rows[key] = {
+                "diff": 100 * res["diff"],
+                "p_value": res["p_value"],
+                "clusters": res["clusters"],
+                "n": res["n"],
+            }
+            attrs["lo"][key] = {"diff": 100 * res["lo"]}
+            attrs["hi"][key] = {"diff": 100 * res["hi"]}
+    out = pd.DataFrame.from_dict(rows, orient="index", columns=["diff", "p_value", "clusters", "n"]).astype(float)
+    out.index = pd.MultiIndex.from_tuples(list(rows), names=["run", "cell"]) if rows else out.index
     out.attrs = attrs
     return out
