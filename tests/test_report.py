@@ -519,7 +519,6 @@ def test_paired_mcnemar_against_the_baseline(study: list) -> None:
     assert mcnemar_table(study, "sft").attrs["n"]["direct_at"]["Original"] == 19
 
 
-
 def test_total_with_start_states_as_the_unit(study: list, tmp_path: Path) -> None:
     from lightning_vrob.report import clustered_table, write_report
 
@@ -539,6 +538,7 @@ def test_total_with_start_states_as_the_unit(study: list, tmp_path: Path) -> Non
     csv = pd.read_csv(written["clustered.csv"])
     assert list(csv.columns) == ["run", "cell", "step", "diff", "p_value", "clusters", "n", "lo_diff", "hi_diff"]
     assert csv.loc[0, "step"] == 300 and "## Total vs sft, start states as the unit" in written["table.md"].read_text()
+
 
 def test_attack_placement_table(study: list) -> None:
     from lightning_vrob.report import placement_table
