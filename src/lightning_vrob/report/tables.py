@@ -314,6 +314,18 @@ def delta_table(table: pd.DataFrame, baseline: str) -> pd.DataFrame:
     return out
 
 
+def _baseline_rows(runs: Sequence[RunData], baseline: str, step: int | None) -> pd.DataFrame:
+    """The baseline run's episode rows at ``step``, for the tables that pair every run with it.
+
+    Raises:
+        ValueError: ``baseline`` is not a run name, or ``step`` is missing in it.
+    """
+    names = [r.name for r in runs]
+    if baseline not in names:
+        raise ValueError(f"baseline: no run named {baseline!r}; the runs are {names}")
+    return runs[names.index(baseline)].select(step)[0]
+
+
 def mcnemar_table(
     runs: Sequence[RunData],
     baseline: str,
@@ -341,16 +353,13 @@ def mcnemar_table(
     Raises:
         ValueError: ``baseline`` is not a run name, or ``step`` is missing in a run.
     """
-    names = [r.name for r in runs]
-    if baseline not in names:
-        raise ValueError(f"baseline: no run named {baseline!r}; the runs are {names}")
+    base_df = _baseline_rows(runs, baseline, step)
     if columns is None:
         cols: dict[str, tuple[str, ...]] = dict(COLUMN_CONDITIONS)
     elif isinstance(columns, Mapping):
         cols = {str(k): tuple(v) for k, v in columns.items()}
     else:
         cols = {str(c): (str(c),) for c in columns}
-    base_df, _ = runs[names.index(baseline)].select(step)
     attrs: dict[str, Any] = {"kind": "pvalue", "baseline": baseline, "step": {}, "n": {}, "b01": {}, "b10": {}}
     rows = {}
     for run in runs:
@@ -402,14 +411,11 @@ def clustered_table(
     Raises:
         ValueError: ``baseline`` is not a run name, or ``step`` is missing in a run.
     """
-    names = [r.name for r in runs]
-    if baseline not in names:
-        raise ValueError(f"baseline: no run named {baseline!r}; the runs are {names}")
+    base_df = _baseline_rows(runs, baseline, step)
     if columns is None:
         cols = {c: conds for c, conds in COLUMN_CONDITIONS.items() if len(conds) > 1}
     else:
         cols = {str(k): tuple(v) for k, v in columns.items()}
-    base_df, _ = runs[names.index(baseline)].select(step)
     rows: dict[tuple[str, str], dict[str, float]] = {}
     attrs: dict[str, Any] = {"kind": "clustered", "baseline": baseline, "step": {}, "lo": {}, "hi": {}}
     attrs["digits"] = {"diff": 1, "clusters": 0, "n": 0}
