@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from lightning_vrob import metrics as M
-from lightning_vrob.plots import plot_curves, plot_reliance_map
+from lightning_vrob.plots import plot_curves, plot_reliance_map, plot_success_profile
 
 
 # ------------------------------------------------------------------------------------ collapse index / regime
@@ -256,6 +256,20 @@ def test_plots_write_png(tmp_path):
         plot_curves([], tmp_path / "x.png")
     with pytest.raises(ValueError, match=r"history\[0\]: expected keys 'step' and 'rates'"):
         plot_curves([{"step": 1}], tmp_path / "x.png")
+
+
+def test_success_profile_plot(tmp_path):
+    rates = {"sft": {"Original": 0.9, "Camera": 0.6, "Total": 0.48}, "swap": {"Camera": 0.72, "Total": float("nan")}}
+    ivs = {"sft": {"Camera": (0.45, 0.74)}, "swap": {"Camera": (0.57, 0.84), "Total": (0.5, 0.6)}}
+    p = plot_success_profile(rates, tmp_path / "sub" / "t.png", intervals=ivs, title="Table 1")
+    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match=r"rates: expected a non-empty mapping"):
+        plot_success_profile({}, tmp_path / "x.png")
+    with pytest.raises(ValueError, match=r"rates\['sft'\]: expected a mapping column -> rate, got 0.5"):
+        plot_success_profile({"sft": 0.5}, tmp_path / "x.png")  # type: ignore[dict-item]
+    with pytest.raises(ValueError, match=r"rates: expected at least one finite rate in the columns \['Layout'\]"):
+        plot_success_profile(rates, tmp_path / "x.png", columns=["Layout"])
+    assert not (tmp_path / "x.png").exists()
 
 
 def test_clustered_paired_test_is_mcnemar_with_one_episode_per_cluster():

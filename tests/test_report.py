@@ -319,7 +319,7 @@ def test_main_writes_all_outputs(run_dirs: tuple[Path, Path], tmp_path: Path, ca
     assert "## Success rates (%)" in stdout and "## Δ vs sft (pp)" in stdout and "torn last line" in stdout
     for name in ("table.md", "table.csv", "deltas.csv", "interventions.csv", "reliance_map.png", "curves.png"):
         assert (out / name).stat().st_size > 0, name
-    for name in ("reliance_map.png", "curves.png"):
+    for name in ("reliance_map.png", "curves.png", "success_profile.png"):
         assert (out / name).read_bytes()[:8] == PNG_MAGIC
     csv = pd.read_csv(out / "table.csv", index_col="run")
     assert csv.loc["sft", "Total"] == pytest.approx(100 / 3) and csv.loc["sft", "n_Total"] == 15
@@ -599,7 +599,7 @@ def test_cli_study_outputs(study: list, tmp_path: Path, capsys) -> None:
     assert "Left out (S(clean) = 0): sft@0" in stdout
     names = ["table.md", "table.csv", "pvalues.csv", "interventions.csv", "interventions_pvalues.csv", "placement.csv"]
     names += ["probe_rollout.csv", "probe_correlation.csv", "reliance_map.png", "curves.png", "probe_scatter.png"]
-    names += [f"maps/{r}.png" for r in STUDY]
+    names += ["clustered.csv", "success_profile.png", *(f"maps/{r}.png" for r in STUDY)]
     for name in names:
         assert (out / name).stat().st_size > 0, name
     table = pd.read_csv(out / "table.csv", index_col="run")

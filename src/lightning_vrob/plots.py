@@ -16,6 +16,8 @@ directly, so pyplot's global backend is left alone.
   point per evaluated checkpoint (paper Fig. 2c), with interval bands; one policy or several.
 - :func:`plot_probe_scatter`: an offline probe metric against the closed-loop reliance, one point per
   checkpoint, with the rank correlation in the panel title.
+- :func:`plot_success_profile`: the paper's Table 1 as a picture: success per column (Original, the seven
+  LIBERO-Plus axes, Total) with interval bars, one colour per policy side by side.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from lightning_vrob.conditions import VIEW_NAMES, format_strength, parse_conditi
 from lightning_vrob.metrics import DEFAULT_SUFFICIENT_RATIO, REGIMES
 from lightning_vrob.metrics import regime as regime_of
 
-__all__ = ["corruption_pairs", "plot_curves", "plot_probe_scatter", "plot_reliance_map"]
+__all__ = ["corruption_pairs", "plot_curves", "plot_probe_scatter", "plot_reliance_map", "plot_success_profile"]
 
 Interval = tuple[float, float]
 
@@ -538,4 +540,75 @@ def plot_probe_scatter(
         axes[0, -1].legend(fontsize=7, loc="best")
     if title:
         fig.suptitle(title, fontsize=10)
+    return _save(fig, path)
+
+
+# ---------------------------------------------------------------------------------------------- Table 1
+def plot_success_profile(
+    rates: Mapping[str, Mapping[str, float]],
+    path: str | Path,
+    *,
+    intervals: Mapping[str, Mapping[str, Interval]] | None = None,
+    columns: Sequence[str] | None = None,
+    title: str | None = None,
+) -> Path:
+    """Success per column for several policies, side by side with interval bars (Table 1 as a figure).
+
+    Args:
+        rates: ``policy -> {column: success fraction}`` (e.g. Original, the seven axes, Total); missing or nan
+            cells are left empty.
+        path: output file (parents are created).
+        intervals: ``policy -> {column: (lo, hi)}`` fractions, drawn as error bars (e.g. 95 % Wilson).
+        columns: the columns in order (None: every column of the first policy that has one, in its order).
+        title: figure title.
+
+    Returns:
+        The path written.
+
+    Raises:
+        ValueError: ``rates`` is empty, a policy's rates are not a mapping, or no cell is finite.
+
+    Example:
+        >>> import tempfile, os
+        >>> r = {"SFT": {"Camera": 0.6, "Total": 0.48}, "Swap": {"Camera": 0.72, "Total": 0.56}}
+        >>> plot_success_profile(r, os.path.join(tempfile.mkdtemp(), "t.png")).suffix
+        '.png'
+    """
+    import numpy as np
+
+    if not isinstance(rates, Mapping) or not rates:
+        raise ValueError(f"rates: expected a non-empty mapping policy -> {{column: rate}}, got {rates!r}")
+    for name, row in rates.items():
+        if not isinstance(row, Mapping):
+            raise ValueError(f"rates[{name!r}]: expected a mapping column -> rate, got {row!r}")
+    if columns is None:
+        columns = list(dict.fromkeys(str(c) for row in rates.values() for c in row))
+    cols = list(columns)
+    if not any(_finite(row.get(c)) for row in rates.values() for c in cols):
+        raise ValueError(f"rates: expected at least one finite rate in the columns {cols}, got none")
+    ivs = intervals or {}
+    n = len(rates)
+    width = 0.8 / n
+    x = np.arange(len(cols))
+    fig, axes = _figure(max(6.0, 0.75 * len(cols) * max(n, 2) / 2 + 2.0), 3.8)
+    ax = axes[0, 0]
+    for i, (name, row) in enumerate(rates.items()):
+        xs = x + (i - (n - 1) / 2) * width
+        vals = [float(row[c]) if _finite(row.get(c)) else math.nan for c in cols]
+        ax.bar(xs, [100 * v for v in vals], width, color=_color(i), alpha=0.85, label=str(name))
+        errs = [
+            _errs(v, _interval(ivs.get(name, {}).get(c))) if _finite(v) else None
+            for v, c in zip(vals, cols, strict=True)
+        ]
+        keep = [k for k, e in enumerate(errs) if e is not None]
+        if keep:
+            yerr = np.array([[errs[k][0][0] for k in keep], [errs[k][1][0] for k in keep]])  # type: ignore[index]
+            ax.errorbar(xs[keep], [100 * vals[k] for k in keep], yerr=yerr, fmt="none", ecolor="black", lw=0.8)
+    ax.set_xticks(x, cols, fontsize=8)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success (%)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=7, loc="upper right", ncols=min(n, 4))
+    if title:
+        ax.set_title(title, fontsize=10)
     return _save(fig, path)

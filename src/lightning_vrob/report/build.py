@@ -12,7 +12,7 @@ from typing import Any
 import pandas as pd
 
 from lightning_vrob.metrics import DEFAULT_SUFFICIENT_RATIO
-from lightning_vrob.plots import plot_curves, plot_probe_scatter, plot_reliance_map
+from lightning_vrob.plots import plot_curves, plot_probe_scatter, plot_reliance_map, plot_success_profile
 from lightning_vrob.report.curves import curve_keys, histories, reliance_inputs
 from lightning_vrob.report.loading import RunData
 from lightning_vrob.report.markdown import to_markdown
@@ -212,7 +212,8 @@ def write_report(
     ``interventions_pvalues.csv``; ``interventions.csv`` (Table 3) when any run has view interventions;
     ``placement.csv`` (Table 7); ``probe_rollout.csv`` and ``probe_correlation.csv`` when a checkpoint has both;
     plots unless ``plots=False``: ``reliance_map.png`` (all runs), ``maps/<run>.png`` (one per run with view
-    interventions, Fig. 2 style), ``curves.png`` (per checkpoint, interval bands), ``probe_scatter.png``.
+    interventions, Fig. 2 style), ``success_profile.png`` (Table 1 as bars with Wilson intervals, when a run has
+    rollouts of its columns), ``curves.png`` (per checkpoint, interval bands), ``probe_scatter.png``.
 
     Args:
         runs: loaded runs.
@@ -283,6 +284,18 @@ def _write_plots(
         except ValueError:
             continue
         written[f"maps/{path.name}"] = path
+    success = t.success.drop(columns=[c for c in t.success.columns if t.success[c].isna().all()])
+    if not success.empty and not success.isna().all(axis=None):
+        # Table 1 in % with its Wilson intervals (attrs, in %) -> the plot's fractions
+        rates = {str(r): {str(c): float(success.loc[r, c]) / 100 for c in success.columns} for r in success.index}
+        lo, hi = t.success.attrs.get("lo", {}), t.success.attrs.get("hi", {})
+        ivs = {
+            str(r): {str(c): (lo[r][c] / 100, hi[r][c] / 100) for c in success.columns if c in lo.get(r, {})}
+            for r in success.index
+        }
+        written["success_profile.png"] = plot_success_profile(
+            rates, out / "success_profile.png", intervals=ivs, title="Success per LIBERO-Plus axis (Table 1)"
+        )
     hist = histories(runs)
     if hist:
         written["curves.png"] = plot_curves(hist, out / "curves.png", keys=curve_keys(hist), title="Per checkpoint")
