@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import shutil
 from pathlib import Path
 
 import pandas as pd
@@ -587,6 +588,21 @@ def test_probe_against_closed_loop_reliance(study: list, tmp_path: Path) -> None
     assert png.read_bytes()[:8] == PNG_MAGIC
     with pytest.raises(ValueError, match="points: expected at least one checkpoint with a finite 'reliance'"):
         plot_probe_scatter([{"run": "a", "step": 1, "reliance": 0.1}], tmp_path / "x.png", metrics=["val/probe/d_mean"])
+
+
+def test_a_checkpoint_two_runs_share_counts_once(study: list, tmp_path: Path) -> None:
+    from lightning_vrob.report import build_tables, probe_rollout_correlation, probe_rollout_points
+
+    # an SFT->X run that starts from SFT's checkpoint holds SFT's evaluation of it: here every checkpoint
+    shutil.copytree(study[0].path, tmp_path / "sft_copy")
+    runs = [*study, load_run(tmp_path / "sft_copy")]
+    pts = probe_rollout_points(runs, resamples=200)
+    assert len(pts) == 8 and pts.attrs["shared"] == ["sft_copy@100 = sft@100", "sft_copy@300 = sft@300"]
+    assert probe_rollout_correlation(pts).loc["val/probe/grad_share_third", "n"] == 8
+    md = build_tables(runs, resamples=200).markdown()
+    assert "Counted once (one checkpoint, two runs): sft_copy@100 = sft@100, sft_copy@300 = sft@300." in md
+    # a probe metric the run did not log leaves nothing to tell two checkpoints apart by: both stay
+    assert len(probe_rollout_points(runs, ("val/probe/grad_share_third", "val/probe/nope"), resamples=200)) == 10
 
 
 def test_cli_study_outputs(study: list, tmp_path: Path, capsys) -> None:

@@ -102,6 +102,9 @@ def _correlation_view(t: ReportTables) -> pd.DataFrame | None:
     )
     if skipped:
         note += f" Left out (S(clean) = 0): {', '.join(skipped)}."
+    shared = t.probe_points.attrs.get("shared", [])
+    if shared:
+        note += f" Counted once (one checkpoint, two runs): {', '.join(shared)}."
     out.attrs = {
         "kind": "correlation",
         "note": note,

@@ -42,7 +42,11 @@ def probe_rollout_points(
 
     A checkpoint enters when the run has rollouts at it under ``clean``, ``blackout_third`` and
     ``blackout_wrist`` and ``S(clean) > 0`` (the reliance is undefined at zero clean success; such checkpoints
-    are counted in ``df.attrs["skipped"]``). Probe values missing from the CSV log are nan.
+    are counted in ``df.attrs["skipped"]``). Probe values missing from the CSV log are nan. A checkpoint two
+    runs share (an SFT->X run starts from its SFT parent's checkpoint, and a study may give it the parent's
+    evaluation) enters once: a row whose rates, ``n`` and every probe value (all logged) equal an earlier
+    row's is left out and named in ``df.attrs["shared"]`` (``"<run>@<step> = <run>@<step>"``), since counting
+    it twice would give the correlation a point it does not have.
 
     Args:
         runs: loaded runs.
@@ -57,6 +61,8 @@ def probe_rollout_points(
     """
     rows: list[dict[str, Any]] = []
     skipped: list[str] = []
+    shared: list[str] = []
+    seen: dict[tuple[float, ...], str] = {}
     for run in runs:
         for step in run.steps:
             df, _ = run.select(step)
@@ -70,10 +76,17 @@ def probe_rollout_points(
             row: dict[str, Any] = {"run": run.name, "step": int(step), **rates, "n": ci.n}
             row.update(reliance=-ci.value, reliance_lo=-ci.hi, reliance_hi=-ci.lo)
             row.update({m: run.metric_at(m, int(step)) for m in metrics})
+            probe = [float(row[m]) for m in metrics]
+            if probe and all(math.isfinite(v) for v in probe):
+                signature = (*rates.values(), float(ci.n), *probe)
+                if signature in seen:
+                    shared.append(f"{run.name}@{step} = {seen[signature]}")
+                    continue
+                seen[signature] = f"{run.name}@{step}"
             rows.append(row)
     cols = ["run", "step", "clean", "blackout_third", "blackout_wrist", "n", "reliance", "reliance_lo", "reliance_hi"]
     out = pd.DataFrame(rows, columns=[*cols, *metrics])
-    out.attrs = {"skipped": skipped}
+    out.attrs = {"skipped": skipped, "shared": shared}
     return out
 
 
