@@ -595,7 +595,10 @@ def test_a_checkpoint_two_runs_share_counts_once(study: list, tmp_path: Path) ->
 
     # an SFT->X run that starts from SFT's checkpoint holds SFT's evaluation of it: here every checkpoint
     shutil.copytree(study[0].path, tmp_path / "sft_copy")
-    runs = [*study, load_run(tmp_path / "sft_copy")]
+    copy = load_run(tmp_path / "sft_copy")
+    probe = [c for c in copy.metrics.columns if c.startswith("val/probe/")]
+    copy.metrics[probe] = copy.metrics[probe].astype("float32").astype(float)  # logged in float32 there
+    runs = [*study, copy]
     pts = probe_rollout_points(runs, resamples=200)
     assert len(pts) == 8 and pts.attrs["shared"] == ["sft_copy@100 = sft@100", "sft_copy@300 = sft@300"]
     assert probe_rollout_correlation(pts).loc["val/probe/grad_share_third", "n"] == 8
@@ -603,6 +606,8 @@ def test_a_checkpoint_two_runs_share_counts_once(study: list, tmp_path: Path) ->
     assert "Counted once (one checkpoint, two runs): sft_copy@100 = sft@100, sft_copy@300 = sft@300." in md
     # a probe metric the run did not log leaves nothing to tell two checkpoints apart by: both stay
     assert len(probe_rollout_points(runs, ("val/probe/grad_share_third", "val/probe/nope"), resamples=200)) == 10
+    copy.metrics[probe] = copy.metrics[probe] * 1.001  # another checkpoint with the same success counts
+    assert len(probe_rollout_points(runs, resamples=200)) == 10
 
 
 def test_cli_study_outputs(study: list, tmp_path: Path, capsys) -> None:

@@ -44,9 +44,10 @@ def probe_rollout_points(
     ``blackout_wrist`` and ``S(clean) > 0`` (the reliance is undefined at zero clean success; such checkpoints
     are counted in ``df.attrs["skipped"]``). Probe values missing from the CSV log are nan. A checkpoint two
     runs share (an SFT->X run starts from its SFT parent's checkpoint, and a study may give it the parent's
-    evaluation) enters once: a row whose rates, ``n`` and every probe value (all logged) equal an earlier
-    row's is left out and named in ``df.attrs["shared"]`` (``"<run>@<step> = <run>@<step>"``), since counting
-    it twice would give the correlation a point it does not have.
+    evaluation) enters once: a row whose rates and ``n`` equal an earlier row's and whose every probe value (all
+    logged) agrees with it to float32 precision (relative 1e-6: one run may have logged the value in float32,
+    the other in float64) is left out and named in ``df.attrs["shared"]`` (``"<run>@<step> = <run>@<step>"``),
+    since counting it twice would give the correlation a point it does not have.
 
     Args:
         runs: loaded runs.
@@ -62,7 +63,7 @@ def probe_rollout_points(
     rows: list[dict[str, Any]] = []
     skipped: list[str] = []
     shared: list[str] = []
-    seen: dict[tuple[float, ...], str] = {}
+    seen: list[tuple[tuple[float, ...], list[float], str]] = []  # (rates and n, probe values, "<run>@<step>")
     for run in runs:
         for step in run.steps:
             df, _ = run.select(step)
@@ -78,16 +79,22 @@ def probe_rollout_points(
             row.update({m: run.metric_at(m, int(step)) for m in metrics})
             probe = [float(row[m]) for m in metrics]
             if probe and all(math.isfinite(v) for v in probe):
-                signature = (*rates.values(), float(ci.n), *probe)
-                if signature in seen:
-                    shared.append(f"{run.name}@{step} = {seen[signature]}")
+                counts = (*rates.values(), float(ci.n))
+                same = next((name for c, v, name in seen if c == counts and _agree(v, probe)), None)
+                if same is not None:
+                    shared.append(f"{run.name}@{step} = {same}")
                     continue
-                seen[signature] = f"{run.name}@{step}"
+                seen.append((counts, probe, f"{run.name}@{step}"))
             rows.append(row)
     cols = ["run", "step", "clean", "blackout_third", "blackout_wrist", "n", "reliance", "reliance_lo", "reliance_hi"]
     out = pd.DataFrame(rows, columns=[*cols, *metrics])
     out.attrs = {"skipped": skipped, "shared": shared}
     return out
+
+
+def _agree(a: Sequence[float], b: Sequence[float]) -> bool:
+    """Whether two checkpoints' probe values are the same numbers to float32 precision."""
+    return all(math.isclose(x, y, rel_tol=1e-6, abs_tol=1e-12) for x, y in zip(a, b, strict=True))
 
 
 def spearman_interval(x: Sequence[float], y: Sequence[float], confidence: float = 0.95) -> dict[str, float]:
