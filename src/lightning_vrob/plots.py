@@ -559,7 +559,7 @@ def plot_success_profile(
             cells are left empty.
         path: output file (parents are created).
         intervals: ``policy -> {column: (lo, hi)}`` fractions, drawn as error bars (e.g. 95 % Wilson).
-        columns: the columns in order (None: every column of the first policy that has one, in its order).
+        columns: the columns in order (None: every column any policy has, in first-seen order).
         title: figure title.
 
     Returns:
