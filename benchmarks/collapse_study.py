@@ -890,6 +890,16 @@ def report(p: Protocol, runs: Sequence[Run], progress: dict[str, Any] | None = N
         at_views = {r.key: r.attacked for r in runs if any(d.name == r.key for d in loaded)}
         written = write_report(loaded, p.out / "report", baseline=baseline, at_views=at_views)
         summary["report"] = {k: str(v) for k, v in written.items()}
+        # A method is compared with the SFT of its own seed (an SFT->X run starts from it; McNemar pairs episodes,
+        # not trainings), so every later seed with an SFT run and another run gets report/seed<k>/ (no plots).
+        seed_of = {r.key: r.seed for r in runs}
+        for seed in sorted({seed_of[d.name] for d in loaded} - {0}):
+            mine = [d for d in loaded if seed_of[d.name] == seed]
+            sft = f"sft_s{seed}"
+            if len(mine) > 1 and any(d.name == sft for d in mine):
+                views = {k: v for k, v in at_views.items() if seed_of[k] == seed}
+                sub = write_report(mine, p.out / "report" / f"seed{seed}", baseline=sft, at_views=views, plots=False)
+                summary["report"].update({f"seed{seed}/{k}": str(v) for k, v in sub.items()})
     _write_json(p.out / "summary.json", summary)
     return summary
 

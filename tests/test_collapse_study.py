@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -378,3 +379,23 @@ def test_is_done_counts_copied_checkpoints_only_once_copied(study, tmp_path):
     dst.write_text("")
     assert study.is_done(copy, p)
     assert not study.is_done(study.Job("train", swap), p)
+
+
+def test_the_report_compares_each_later_seed_with_its_own_sft(study, tmp_path):
+    p = study.Protocol(out=tmp_path, seeds=2)
+    runs = {r.key: r for r in study.all_runs(2)}
+    for key, wins in (("sft_s0", 10), ("sft_s1", 4), ("direct_at_s1", 10)):
+        rows = [
+            {"suite": "libero_spatial", "task_id": 0, "init_state": 30 + i, "condition": "clean", "seed": i,
+             "severity": None, "success": i < wins, "steps": 10, "wall_s": 1.0, "error": ""}
+            for i in range(10)
+        ]  # fmt: skip
+        path = tmp_path / key / "eval" / "step=5000" / "views.jsonl"
+        path.parent.mkdir(parents=True)
+        path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    summary = study.report(p, [runs[k] for k in ("sft_s0", "sft_s1", "direct_at_s1")], progress={})
+    main = pd.read_csv(tmp_path / "report" / "pvalues.csv", index_col="run")
+    assert main.loc["direct_at_s1", "Original"] == pytest.approx(1.0)  # 10 vs sft_s0's 10: nothing to tell apart
+    own = pd.read_csv(tmp_path / "report" / "seed1" / "pvalues.csv", index_col="run")
+    assert list(own.index) == ["direct_at_s1"] and own.loc["direct_at_s1", "Original"] == pytest.approx(2 * 0.5**6)
+    assert "seed1/pvalues.csv" in summary["report"] and not (tmp_path / "report" / "seed1" / "curves.png").exists()
