@@ -888,7 +888,15 @@ def report(p: Protocol, runs: Sequence[Run], progress: dict[str, Any] | None = N
     if loaded:
         baseline = "sft_s0" if any(d.name == "sft_s0" for d in loaded) else None
         at_views = {r.key: r.attacked for r in runs if any(d.name == r.key for d in loaded)}
-        written = write_report(loaded, p.out / "report", baseline=baseline, at_views=at_views)
+        have = {d.name for d in loaded}
+        across: dict[str, list[tuple[str, str]]] = {}  # a method with >= 2 seeds against each seed's own SFT
+        for r in runs:
+            if r.name != "sft" and not r.control and r.key in have and Run("sft", r.seed).key in have:
+                across.setdefault(r.name, []).append((r.key, Run("sft", r.seed).key))
+        across = {m: pairs for m, pairs in across.items() if len(pairs) > 1}
+        written = write_report(
+            loaded, p.out / "report", baseline=baseline, at_views=at_views, across_seeds=across or None
+        )
         summary["report"] = {k: str(v) for k, v in written.items()}
         # A method is compared with the SFT of its own seed (an SFT->X run starts from it; McNemar pairs episodes,
         # not trainings), so every later seed with an SFT run and another run gets report/seed<k>/ (no plots).

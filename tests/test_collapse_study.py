@@ -384,7 +384,7 @@ def test_is_done_counts_copied_checkpoints_only_once_copied(study, tmp_path):
 def test_the_report_compares_each_later_seed_with_its_own_sft(study, tmp_path):
     p = study.Protocol(out=tmp_path, seeds=2)
     runs = {r.key: r for r in study.all_runs(2)}
-    for key, wins in (("sft_s0", 10), ("sft_s1", 4), ("direct_at_s1", 10)):
+    for key, wins in (("sft_s0", 10), ("sft_s1", 4), ("direct_at_s1", 10), ("direct_at_s0", 9)):
         rows = [
             {"suite": "libero_spatial", "task_id": 0, "init_state": 30 + i, "condition": "clean", "seed": i,
              "severity": None, "success": i < wins, "steps": 10, "wall_s": 1.0, "error": ""}
@@ -393,9 +393,14 @@ def test_the_report_compares_each_later_seed_with_its_own_sft(study, tmp_path):
         path = tmp_path / key / "eval" / "step=5000" / "views.jsonl"
         path.parent.mkdir(parents=True)
         path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    summary = study.report(p, [runs[k] for k in ("sft_s0", "sft_s1", "direct_at_s1")], progress={})
+    summary = study.report(p, [runs[k] for k in ("sft_s0", "sft_s1", "direct_at_s0", "direct_at_s1")], progress={})
     main = pd.read_csv(tmp_path / "report" / "pvalues.csv", index_col="run")
     assert main.loc["direct_at_s1", "Original"] == pytest.approx(1.0)  # 10 vs sft_s0's 10: nothing to tell apart
     own = pd.read_csv(tmp_path / "report" / "seed1" / "pvalues.csv", index_col="run")
     assert list(own.index) == ["direct_at_s1"] and own.loc["direct_at_s1", "Original"] == pytest.approx(2 * 0.5**6)
     assert "seed1/pvalues.csv" in summary["report"] and not (tmp_path / "report" / "seed1" / "curves.png").exists()
+    # over seeds, each against its own SFT: -10 pp (9 vs 10) and +60 pp (10 vs 4)
+    seeds = pd.read_csv(tmp_path / "report" / "seeds.csv", index_col=["method", "cell"])
+    assert list(seeds.index) == [("direct_at", "Original")]
+    assert seeds.loc[("direct_at", "Original"), "mean"] == pytest.approx(25.0)
+    assert seeds.loc[("direct_at", "Original"), "per_run"] == "direct_at_s0 -10.0, direct_at_s1 +60.0"

@@ -294,6 +294,32 @@ def test_clustered_paired_test_counts_clusters_not_episodes():
     assert one["p_value"] == 1.0 and one["diff"] == pytest.approx(2 / 3)
 
 
+def test_across_seeds_test_is_a_t_test_over_seeds():
+    # by hand: mean 0.06, sd 0.04, se 0.04 / sqrt(3), t(2, 0.975) = 4.3027: [0.06 -+ 0.0994]
+    r = M.across_seeds_test([0.10, 0.02, 0.06])
+    assert (r["seeds"], r["up"], r["down"]) == (3.0, 3.0, 0.0) and r["mean"] == pytest.approx(0.06)
+    half = 4.302653 * 0.04 / math.sqrt(3)
+    assert (r["lo"], r["hi"]) == (pytest.approx(0.06 - half), pytest.approx(0.06 + half))
+    # t = 0.06 / (0.04 / sqrt 3) = 2.598 on 2 degrees of freedom: two-sided p = 0.1217
+    assert r["p_value"] == pytest.approx(0.1217, abs=1e-4)
+    assert M.across_seeds_test([0.1, 0.2], confidence=0.5)["hi"] < M.across_seeds_test([0.1, 0.2])["hi"]
+    mixed = M.across_seeds_test([0.2, -0.1, 0.0])
+    assert (mixed["up"], mixed["down"]) == (1.0, 1.0)
+    one = M.across_seeds_test([0.3])
+    assert one["mean"] == 0.3 and all(math.isnan(one[k]) for k in ("lo", "hi", "p_value"))
+    flat = M.across_seeds_test([0.1, 0.1])  # no spread: an interval of width 0, no test
+    assert (flat["lo"], flat["hi"]) == (0.1, 0.1) and math.isnan(flat["p_value"])
+
+
+def test_across_seeds_test_rejects_bad_input():
+    with pytest.raises(ValueError, match=r"diffs: expected one difference per seed, got none"):
+        M.across_seeds_test([])
+    with pytest.raises(ValueError, match=r"diffs: expected finite numbers, got \[0.1, nan\]"):
+        M.across_seeds_test([0.1, float("nan")])
+    with pytest.raises(ValueError, match=r"confidence: expected a value in \(0, 1\), got 0"):
+        M.across_seeds_test([0.1, 0.2], confidence=0)
+
+
 def test_clustered_paired_test_rejects_bad_input():
     with pytest.raises(ValueError, match=r"a, b, clusters: .* got 2, 2 and 1"):
         M.clustered_paired_test([1, 0], [0, 0], [0])

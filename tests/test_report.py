@@ -541,6 +541,50 @@ def test_total_with_start_states_as_the_unit(study: list, tmp_path: Path) -> Non
     assert csv.loc[0, "step"] == 300 and "## Total vs sft, start states as the unit" in written["table.md"].read_text()
 
 
+def test_a_method_against_its_own_seeds_baseline(study: list, tmp_path: Path) -> None:
+    from lightning_vrob.metrics import across_seeds_test
+    from lightning_vrob.report import across_seeds_table, write_report
+
+    # two "seeds" of a method, each against its own baseline: direct_at vs sft and third_at vs wrist_at
+    groups = {"at": [("direct_at", "sft"), ("third_at", "wrist_at")]}
+    t = across_seeds_table(study, groups, columns={"Original": ["clean"], "Camera": ["camera"]})
+    assert list(t.index) == [("at", "Original"), ("at", "Camera")]
+    row = t.loc[("at", "Original")]  # clean at step 300: 18 vs 16 (+10 pp), 18 vs 10 (+40 pp)
+    assert (row["seeds"], row["up"], row["down"], row["n"]) == (2, 2, 0, 40)
+    assert row["mean"] == pytest.approx(25.0) and row["per_run"] == "direct_at +10.0, third_at +40.0"
+    assert row["p_seeds"] == pytest.approx(across_seeds_test([0.1, 0.4])["p_value"])
+    # pooled: 2 + 8 discordant episodes, all one way, each (pair, start state) its own cluster: 2 * 0.5**10;
+    # merging the two pairs' start states (16 and 17 differ in both) would give 8 clusters, 2 * 0.5**8
+    assert row["pooled"] == pytest.approx(25.0) and row["p_pooled"] == pytest.approx(2 * 0.5**10)
+    lo, hi = t.attrs["lo"][("at", "Original")], t.attrs["hi"][("at", "Original")]
+    assert lo["mean"] == -100.0 and hi["mean"] == 100.0  # t(1) = 12.7: the interval of 2 seeds, clipped
+    assert 0 < lo["pooled"] < 25 < hi["pooled"]
+    cam = t.loc[("at", "Camera")]  # only the first pair ran the camera axis: one seed, nothing over seeds
+    assert cam["seeds"] == 1 and cam["mean"] == pytest.approx(50.0) and pd.isna(cam["p_seeds"])
+    assert t.attrs["step"][("at", "Camera")] == 300
+    md = to_markdown(t)
+    assert "| at     | Original |" in md and "+25.0 [-100.0, 100.0]" in md and "at: direct_at vs sft" in md
+    cam_cells = [c.strip() for c in md.splitlines()[3].split("|")[1:-1]]
+    assert cam_cells[:7] == ["at", "Camera", "1", "1", "0", "+50.0", "–"]  # counts unsigned, no interval
+    for bad, msg in [
+        ({}, r"groups: expected at least one method"),
+        ({"at": []}, r"groups\['at'\]: expected at least one \(run, baseline\) pair"),
+        ({"at": [("direct_at", "SFT")]}, r"groups\['at'\]: no run named 'SFT'; the runs are \['sft'"),
+        ({"at": [("sft", "sft")]}, r"groups\['at'\]: run 'sft' is paired with itself"),
+        ({"at": [("direct_at", "sft"), ("direct_at", "wrist_at")]}, r"a run appears twice"),
+        ({"at": ["direct_at"]}, r"expected \(run, baseline\) pairs, got 'direct_at'"),
+    ]:
+        with pytest.raises(ValueError, match=msg):
+            across_seeds_table(study, bad)
+    written = write_report(study, tmp_path / "rep", plots=False, resamples=200, across_seeds=groups)
+    csv = pd.read_csv(written["seeds.csv"])
+    assert list(csv.columns[:3]) == ["method", "cell", "step"]
+    assert list(csv["cell"]) == ["Original", "Camera", "Noise", "Total"]  # the Table-1 columns either pair ran
+    assert {"lo_mean", "hi_mean", "lo_pooled", "hi_pooled", "per_run"} <= set(csv.columns)
+    assert "## Over training seeds, each run vs its own seed's baseline" in written["table.md"].read_text()
+    assert "seeds.csv" not in write_report(study, tmp_path / "rep2", plots=False, resamples=200)
+
+
 def test_attack_placement_table(study: list) -> None:
     from lightning_vrob.report import placement_table
 
@@ -613,14 +657,16 @@ def test_a_checkpoint_two_runs_share_counts_once(study: list, tmp_path: Path) ->
 def test_cli_study_outputs(study: list, tmp_path: Path, capsys) -> None:
     out = tmp_path / "rep"
     args = [str(r.path) for r in study] + ["--baseline", "sft", "--at-views", "sft=SFT", "--out", str(out)]
-    assert main([*args, "--resamples", "200"]) == 0
+    seeds = ["--across-seeds", "at=direct_at:sft,third_at:wrist_at", "wrist=wrist_at:sft"]
+    assert main([*args, "--resamples", "200", *seeds]) == 0
     stdout = capsys.readouterr().out
-    for head in ("## Paired tests vs sft", "## View interventions", "## Attack placement", "## Offline probe vs"):
+    heads = ("## Paired tests vs sft", "## View interventions", "## Attack placement", "## Offline probe vs")
+    for head in (*heads, "## Over training seeds"):
         assert head in stdout, head
     assert "Left out (S(clean) = 0): sft@0" in stdout
     names = ["table.md", "table.csv", "pvalues.csv", "interventions.csv", "interventions_pvalues.csv", "placement.csv"]
     names += ["probe_rollout.csv", "probe_correlation.csv", "reliance_map.png", "curves.png", "probe_scatter.png"]
-    names += ["clustered.csv", "success_profile.png", *(f"maps/{r}.png" for r in STUDY)]
+    names += ["clustered.csv", "seeds.csv", "success_profile.png", *(f"maps/{r}.png" for r in STUDY)]
     for name in names:
         assert (out / name).stat().st_size > 0, name
     table = pd.read_csv(out / "table.csv", index_col="run")
@@ -630,12 +676,18 @@ def test_cli_study_outputs(study: list, tmp_path: Path, capsys) -> None:
     assert pv.loc["direct_at", "Total"] == pytest.approx(2 * 0.5**18) and pv.loc["direct_at", "n_Total"] == 40
     place = pd.read_csv(out / "placement.csv")
     assert set(place["AT views"]) == {"SFT", "third", "wrist", "both"}
+    by_seed = pd.read_csv(out / "seeds.csv", index_col=["method", "cell"])
+    assert by_seed.loc[("at", "Original"), "mean"] == pytest.approx(25.0)
+    assert by_seed.loc[("wrist", "Original"), "mean"] == pytest.approx(-30.0)  # 10 vs 16 of 20
     corr = pd.read_csv(out / "probe_correlation.csv", index_col="metric")
     assert corr.loc["val/probe/grad_share_third", "rho"] == pytest.approx(1.0)
     for bad, msg in (
         (["--at-views", "sft"], "--at-views: expected NAME=VIEWS"),
         (["--at-views", "nope=third"], r"--at-views: no run named \['nope'\]"),
         (["--resamples", "0"], "--resamples: expected a positive int"),
+        (["--across-seeds", "at=direct_at"], r"--across-seeds: expected METHOD=RUN:BASELINE"),
+        (["--across-seeds", "at=a:b", "at=c:d"], r"--across-seeds: method 'at' is given twice"),
+        (["--across-seeds", "at=nope:sft"], r"--across-seeds: no run named \['nope'\]"),
     ):
         with pytest.raises(SystemExit):
             main([str(study[0].path), *bad])

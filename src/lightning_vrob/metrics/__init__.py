@@ -15,7 +15,8 @@ Closed-loop quantities (from rollouts):
   the code :data:`REGIME_CODES` (``0 both_needed, 1 wrist_dominant, 2 third_dominant, 3 either_sufficient``);
 - uncertainty: :func:`wilson_interval`, :func:`collapse_index_interval` (paired bootstrap over episodes,
   paired by :func:`paired_blackout_successes`), :func:`mcnemar_exact` (two policies on the same episodes),
-  :func:`clustered_paired_test` (the same when episodes share start states, e.g. LIBERO-Plus Total).
+  :func:`clustered_paired_test` (the same when episodes share start states, e.g. LIBERO-Plus Total),
+  :func:`across_seeds_test` (two training procedures over seeds: one paired difference per seed).
 
 Offline quantities (from the probe set, paper Appendix C): :func:`paired_stats` of the per-view
 one-step-attack loss increases (mean difference, paired t-statistic, fraction third > wrist), computed
@@ -59,6 +60,7 @@ from lightning_vrob.metrics.success import (
     POOLED,
     SuccessRate,
     SuccessStat,
+    across_seeds_test,
     clustered_paired_test,
     episode_crashed,
     episode_record,
@@ -84,6 +86,7 @@ __all__ = [
     "PairedStats",
     "SuccessRate",
     "SuccessStat",
+    "across_seeds_test",
     "clustered_paired_test",
     "collapse_index",
     "collapse_index_interval",

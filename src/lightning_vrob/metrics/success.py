@@ -436,3 +436,56 @@ def clustered_paired_test(
         ).confidence_interval
         lo, hi = float(ci.low), float(ci.high)
     return {**out, "lo": lo, "hi": hi, "p_value": min(1.0, float(p))}
+
+
+def across_seeds_test(diffs: Sequence[float], *, confidence: float = 0.95) -> dict[str, float]:
+    """Whether a training procedure beats another over training seeds, from one paired difference per seed.
+
+    :func:`mcnemar_exact` and :func:`clustered_paired_test` compare two *trained policies* on the same
+    episodes; whether the *procedure* (e.g. View Swap vs plain SFT) helps is a question over trainings, and two
+    seeds of one procedure can differ by more than the procedures do. Here each seed's difference (that seed's
+    method run minus the same seed's baseline, on the same episodes) is one observation: the mean, its
+    Student-t interval and the one-sample t-test of mean 0 (``scipy.stats.ttest_1samp``, ``n - 1`` degrees of
+    freedom), and how many seeds went each way. With 3 seeds the interval is wide by construction (t = 4.30 at
+    95 %), which is the honest width: the episodes' own noise sits inside each difference as well.
+
+    Args:
+        diffs: one difference per seed (any scale, e.g. success-rate differences as fractions).
+        confidence: of the interval.
+
+    Returns:
+        ``{"seeds", "mean", "lo", "hi", "p_value", "up", "down"}``: the count, the mean difference, its
+        interval and the two-sided p-value (all nan with one seed, and ``lo = hi = mean`` with p nan when every
+        seed gave the same difference: no spread to test against), the seeds above and below 0.
+
+    Raises:
+        ValueError: ``diffs`` is empty or holds a non-finite value, ``confidence`` is not in (0, 1).
+
+    Example:
+        >>> r = across_seeds_test([0.10, 0.02, 0.06])
+        >>> round(r["mean"], 3), round(r["lo"], 3), round(r["hi"], 3), r["up"]
+        (0.06, -0.039, 0.159, 3.0)
+    """
+    values = [float(d) for d in diffs]
+    if not values:
+        raise ValueError("diffs: expected one difference per seed, got none")
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"diffs: expected finite numbers, got {values}")
+    if not 0.0 < float(confidence) < 1.0:
+        raise ValueError(f"confidence: expected a value in (0, 1), got {confidence!r}")
+    mean = sum(values) / len(values)
+    out = {
+        "seeds": float(len(values)),
+        "mean": mean,
+        "up": float(sum(v > 0 for v in values)),
+        "down": float(sum(v < 0 for v in values)),
+    }
+    if len(values) == 1:
+        return {**out, "lo": math.nan, "hi": math.nan, "p_value": math.nan}
+    if max(values) == min(values):
+        return {**out, "lo": mean, "hi": mean, "p_value": math.nan}
+    from scipy.stats import ttest_1samp
+
+    res = ttest_1samp(values, 0.0)
+    ci = res.confidence_interval(float(confidence))
+    return {**out, "lo": float(ci.low), "hi": float(ci.high), "p_value": float(res.pvalue)}

@@ -14,6 +14,8 @@ From one or more run directories (:mod:`lightning_vrob.report.loading` says what
   checkpoint;
 - against a baseline run: :func:`delta_table` (percentage points), :func:`mcnemar_table` (exact McNemar
   p-values on the episodes both evaluated) and :func:`clustered_table` (Total with start states as the unit);
+- over training seeds, :func:`across_seeds_table`: each seed's run against the same seed's baseline, the mean
+  difference with a Student-t interval over seeds (a procedure's effect) and the pooled paired test;
 - the offline probe against the closed-loop reliance ``(S(blackout_wrist) - S(blackout_third)) / S(clean)``
   over all checkpoints of all runs: :func:`probe_rollout_points`, :func:`probe_rollout_correlation`
   (Spearman, Fisher-z interval, n);
@@ -30,7 +32,7 @@ writes ``report/table.md`` (printed too), the CSV tables and the PNG plots (:fun
 
 from lightning_vrob.report.build import ReportTables, build_tables, render_markdown, write_report
 from lightning_vrob.report.cells import CollapseCell, collapse_cell, paired_runs, pooled_cell
-from lightning_vrob.report.cli import build_parser, main, parse_at_views
+from lightning_vrob.report.cli import build_parser, main, parse_across_seeds, parse_at_views
 from lightning_vrob.report.curves import (
     CURVE_METRICS,
     curve_keys,
@@ -53,6 +55,7 @@ from lightning_vrob.report.tables import (
     COLUMN_CONDITIONS,
     PLACEMENT_ORDER,
     TABLE_COLUMNS,
+    across_seeds_table,
     clustered_table,
     delta_table,
     intervention_columns,
@@ -70,6 +73,7 @@ __all__ = [
     "PROBE_METRICS",
     "ROLLOUT_FIELDS",
     "TABLE_COLUMNS",
+    "across_seeds_table",
     "CollapseCell",
     "ReportTables",
     "RunData",
@@ -90,6 +94,7 @@ __all__ = [
     "mcnemar_table",
     "metric_curve",
     "paired_runs",
+    "parse_across_seeds",
     "parse_at_views",
     "placement_table",
     "pooled_cell",

@@ -18,6 +18,7 @@ from lightning_vrob.report.loading import RunData
 from lightning_vrob.report.markdown import to_markdown
 from lightning_vrob.report.probe import PROBE_METRICS, probe_rollout_correlation, probe_rollout_points
 from lightning_vrob.report.tables import (
+    across_seeds_table,
     clustered_table,
     delta_table,
     intervention_table,
@@ -48,6 +49,8 @@ class ReportTables:
             (:func:`~lightning_vrob.report.tables.clustered_table`, with ``baseline``).
         intervention_deltas: Table 3 minus the baseline.
         intervention_pvalues: McNemar p-values of Table 3's success columns.
+        seeds: each method against its baseline over training seeds
+            (:func:`~lightning_vrob.report.tables.across_seeds_table`, with ``across_seeds``).
         notes: what loading skipped or assumed, per run.
     """
 
@@ -62,6 +65,7 @@ class ReportTables:
     clustered: pd.DataFrame | None = None
     intervention_deltas: pd.DataFrame | None = None
     intervention_pvalues: pd.DataFrame | None = None
+    seeds: pd.DataFrame | None = None
     notes: list[str] = dataclasses.field(default_factory=list)
 
     def markdown(self) -> str:
@@ -72,6 +76,7 @@ class ReportTables:
             (f"## Δ vs {b} (pp)", self.deltas),
             (f"## Paired tests vs {b} (exact McNemar p)", self.pvalues),
             (f"## Total vs {b}, start states as the unit", self.clustered),
+            ("## Over training seeds, each run vs its own seed's baseline", self.seeds),
             ("## View interventions", self.interventions if not self.interventions.empty else None),
             (f"## View interventions, Δ vs {b} (pp)", self.intervention_deltas),
             (f"## View interventions, paired tests vs {b} (exact McNemar p)", self.intervention_pvalues),
@@ -125,6 +130,7 @@ def build_tables(
     at_views: Mapping[str, str] | None = None,
     probe_metrics: Sequence[str] = PROBE_METRICS,
     resamples: int = 2000,
+    across_seeds: Mapping[str, Sequence[tuple[str, str]]] | None = None,
 ) -> ReportTables:
     """Every table of the report.
 
@@ -137,10 +143,12 @@ def build_tables(
         at_views: Table 7 tags, ``run -> attacked views`` (default: each run's ``config.json``).
         probe_metrics: CSV metrics compared with the closed-loop reliance.
         resamples: bootstrap resamples of the collapse-index intervals.
+        across_seeds: ``method -> [(run, baseline), ...]``, one pair per training seed (e.g.
+            ``{"sft_swap": [("sft_swap_s0", "sft_s0"), ("sft_swap_s1", "sft_s1")]}``): the over-seeds table.
 
     Raises:
-        ValueError: ``runs`` is empty, ``baseline`` or an ``at_views`` key is not a run name, or ``step`` is
-            missing in a run.
+        ValueError: ``runs`` is empty, ``baseline``, an ``at_views`` key or a run of ``across_seeds`` is not a
+            run name, or ``step`` is missing in a run.
     """
     if not runs:
         raise ValueError("runs: expected at least one run, got none")
@@ -159,6 +167,8 @@ def build_tables(
         baseline=baseline,
         notes=[n for run in runs for n in run.notes],
     )
+    if across_seeds:
+        out.seeds = across_seeds_table(runs, across_seeds, step)
     if baseline is not None:
         out.deltas = delta_table(success, baseline)
         out.pvalues = mcnemar_table(runs, baseline, step)
@@ -176,7 +186,7 @@ def render_markdown(runs: Sequence[RunData], **options: Any) -> str:
     Args:
         runs: loaded runs.
         **options: the keyword arguments of :func:`build_tables` (``baseline``, ``step``, ``sufficient_ratio``,
-            ``at_views``, ``probe_metrics``, ``resamples``).
+            ``at_views``, ``probe_metrics``, ``resamples``, ``across_seeds``).
 
     Raises:
         ValueError: as :func:`build_tables`.
@@ -212,7 +222,9 @@ def write_report(
     ``n_``/``lo_``/``hi_``/``crashed_<column>``); with ``baseline``: ``deltas.csv`` and ``pvalues.csv`` (exact
     McNemar, with ``n_``/``b01_``/``b10_``), ``clustered.csv`` (Total with start states as the unit: ``diff``
     in pp with ``lo_diff``/``hi_diff``, ``p_value``, ``clusters``, ``n``), and for Table 3 ``interventions_deltas.csv``,
-    ``interventions_pvalues.csv``; ``interventions.csv`` (Table 3) when any run has view interventions;
+    ``interventions_pvalues.csv``; with ``across_seeds``: ``seeds.csv`` (per method and cell: ``mean`` and
+    ``pooled`` in pp with ``lo_``/``hi_``, ``p_seeds``, ``p_pooled``, ``up``, ``down``, ``per_run``);
+    ``interventions.csv`` (Table 3) when any run has view interventions;
     ``placement.csv`` (Table 7); ``probe_rollout.csv`` and ``probe_correlation.csv`` when a checkpoint has both;
     plots unless ``plots=False``: ``reliance_map.png`` (all runs), ``maps/<run>.png`` (one per run with view
     interventions, Fig. 2 style), ``success_profile.png`` (Table 1 as bars with Wilson intervals, when a run has
@@ -246,6 +258,7 @@ def write_report(
     put("deltas.csv", t.deltas, raw=True)
     put("pvalues.csv", t.pvalues)
     put("clustered.csv", t.clustered)
+    put("seeds.csv", t.seeds)
     put("interventions.csv", t.interventions)
     put("interventions_deltas.csv", t.intervention_deltas, raw=True)
     put("interventions_pvalues.csv", t.intervention_pvalues)

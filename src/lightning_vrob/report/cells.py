@@ -35,6 +35,7 @@ __all__ = [
     "CLUSTER_KEY",
     "CollapseCell",
     "clustered_cell",
+    "clustered_pairs",
     "collapse_cell",
     "condition_rates",
     "mcnemar_cell",
@@ -148,6 +149,20 @@ def mcnemar_cell(run_df: pd.DataFrame, base_df: pd.DataFrame, conditions: Sequen
     return mcnemar_exact(a, b)
 
 
+def clustered_pairs(
+    run_df: pd.DataFrame, base_df: pd.DataFrame, conditions: Sequence[str]
+) -> tuple[list[bool], list[bool], list[tuple[Any, ...]]]:
+    """A run's and a baseline's successes on their common episodes of ``conditions``, each episode's start state.
+
+    Returns:
+        ``(run, baseline, clusters)``: aligned per-episode successes and the :data:`CLUSTER_KEY` values of each
+        episode (all empty when no episode is common).
+    """
+    (a, b), keys = paired_runs([run_df, base_df], conditions)
+    where = [1 + EPISODE_KEY.index(f) for f in CLUSTER_KEY]  # keys are (condition, *EPISODE_KEY)
+    return a, b, [tuple(k[i] for i in where) for k in keys]
+
+
 def clustered_cell(
     run_df: pd.DataFrame, base_df: pd.DataFrame, conditions: Sequence[str], *, resamples: int = 100_000, seed: int = 0
 ) -> dict[str, float]:
@@ -155,12 +170,10 @@ def clustered_cell(
 
     Returns:
         :func:`lightning_vrob.metrics.clustered_paired_test` of ``a`` = the run, ``b`` = the baseline, clusters
-        :data:`CLUSTER_KEY`: ``{"n", "clusters", "diff", "lo", "hi", "p_value"}`` (rates as fractions); ``n`` 0
-        and the rest nan when no episode is common.
+        :data:`CLUSTER_KEY` (:func:`clustered_pairs`): ``{"n", "clusters", "diff", "lo", "hi", "p_value"}``
+        (rates as fractions); ``n`` 0 and the rest nan when no episode is common.
     """
-    (a, b), keys = paired_runs([run_df, base_df], conditions)
-    if not keys:
+    a, b, clusters = clustered_pairs(run_df, base_df, conditions)
+    if not clusters:
         return {"n": 0.0, "clusters": 0.0, "diff": math.nan, "lo": math.nan, "hi": math.nan, "p_value": math.nan}
-    where = [1 + EPISODE_KEY.index(f) for f in CLUSTER_KEY]  # keys are (condition, *EPISODE_KEY)
-    clusters = [tuple(k[i] for i in where) for k in keys]
     return clustered_paired_test(a, b, clusters, resamples=resamples, seed=seed)

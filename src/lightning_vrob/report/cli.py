@@ -11,7 +11,7 @@ from lightning_vrob.report.build import build_tables, write_report
 from lightning_vrob.report.loading import load_runs
 from lightning_vrob.report.probe import PROBE_METRICS
 
-__all__ = ["build_parser", "main", "parse_at_views"]
+__all__ = ["build_parser", "main", "parse_across_seeds", "parse_at_views"]
 
 
 def parse_at_views(items: Sequence[str] | None) -> dict[str, str]:
@@ -32,6 +32,31 @@ def parse_at_views(items: Sequence[str] | None) -> dict[str, str]:
         if name in out:
             raise ValueError(f"--at-views: run {name!r} is tagged twice")
         out[name] = tag
+    return out
+
+
+def parse_across_seeds(items: Sequence[str] | None) -> dict[str, list[tuple[str, str]]]:
+    """``["swap=swap_s0:sft_s0,swap_s1:sft_s1"]`` -> ``{"swap": [("swap_s0", "sft_s0"), ("swap_s1", "sft_s1")]}``.
+
+    Raises:
+        ValueError: an item is not ``METHOD=RUN:BASELINE[,RUN:BASELINE...]`` or names a method twice.
+
+    Example:
+        >>> parse_across_seeds(["at=at_s0:sft_s0,at_s1:sft_s1"])
+        {'at': [('at_s0', 'sft_s0'), ('at_s1', 'sft_s1')]}
+    """
+    out: dict[str, list[tuple[str, str]]] = {}
+    for item in items or []:
+        method, sep, rest = item.partition("=")
+        pairs = [p.partition(":") for p in rest.split(",")] if rest else []
+        if not sep or not method or not pairs or any(not r or not s or not b for r, s, b in pairs):
+            raise ValueError(
+                f"--across-seeds: expected METHOD=RUN:BASELINE[,RUN:BASELINE...] (e.g. swap=swap_s0:sft_s0,"
+                f"swap_s1:sft_s1), got {item!r}"
+            )
+        if method in out:
+            raise ValueError(f"--across-seeds: method {method!r} is given twice")
+        out[method] = [(r, b) for r, _, b in pairs]
     return out
 
 
@@ -110,6 +135,15 @@ def build_parser() -> argparse.ArgumentParser:
         "at.enabled / at.views of each run's config.json, else 'unknown')",
     )
     p.add_argument(
+        "--across-seeds",
+        nargs="+",
+        metavar="METHOD=RUN:BASELINE,...",
+        default=None,
+        help="compare a training procedure with its baseline over seeds, one RUN:BASELINE pair per seed (e.g. "
+        "swap=swap_s0:sft_s0,swap_s1:sft_s1,swap_s2:sft_s2): mean difference with a Student-t interval over seeds "
+        "and the pooled paired test (seeds.csv)",
+    )
+    p.add_argument(
         "--probe-metrics",
         nargs="+",
         metavar="METRIC",
@@ -137,6 +171,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--resamples: expected a positive int, got {args.resamples}")
     try:
         at_views = parse_at_views(args.at_views)
+        across_seeds = parse_across_seeds(args.across_seeds)
         runs = load_runs(args.run_dirs, args.names, dedupe=not args.keep_duplicates)
         if args.suites:
             runs = [r.filter_suites(args.suites) for r in runs]
@@ -146,6 +181,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         unknown = sorted(set(at_views) - set(names))
         if unknown:
             raise ValueError(f"--at-views: no run named {unknown}; the runs are {names}")
+        unknown = sorted({n for pairs in across_seeds.values() for pair in pairs for n in pair} - set(names))
+        if unknown:
+            raise ValueError(f"--across-seeds: no run named {unknown}; the runs are {names}")
         options = {
             "baseline": args.baseline,
             "step": args.step,
@@ -153,6 +191,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "at_views": at_views,
             "probe_metrics": args.probe_metrics,
             "resamples": args.resamples,
+            "across_seeds": across_seeds or None,
         }
         if args.out is not None:
             written = write_report(runs, args.out, plots=not args.no_plots, **options)

@@ -77,6 +77,18 @@ def _footnote(df: pd.DataFrame) -> str:
             "states (exact up to 100,000 sign patterns, else Monte Carlo), clusters = start states, n = paired "
             "episodes."
         )
+    if kind == "seeds":
+        pairs = "; ".join(
+            f"{m}: " + ", ".join(f"{r} vs {b}" for r, b in ps) for m, ps in df.attrs.get("pairs", {}).items()
+        )
+        return (
+            "Each method against its baseline over training seeds, one (run, baseline) pair per seed on the episodes "
+            "both evaluated: mean = the mean over seeds of each pair's difference (pp) with its 95 % Student-t "
+            "interval over seeds and p_seeds (one-sample t-test; a training procedure's effect, with seeds as the "
+            "unit); up / down = seeds above / below 0; pooled = all pairs' episodes together (pp) with its 95 % "
+            "bootstrap interval and p_pooled (sign-flip test, each pair's start states as clusters: the trained "
+            f"policies held fixed); n = paired episodes; per_run = each pair's difference. Pairs: {pairs}."
+        )
     if kind not in _HEADS:
         return ""
     if kind != "success":
@@ -135,7 +147,8 @@ def to_markdown(
     Args:
         df: the table; NaN cells print as an en dash. A MultiIndex prints one column per level.
         digits: decimals of float cells (``df.attrs["digits"]`` may override it per column).
-        signed: print ``+``/``-`` signs (default: True for :func:`delta_table` output).
+        signed: print ``+``/``-`` signs (default: True for :func:`delta_table` output; ``df.attrs["signed"]``
+            may name columns to sign regardless).
         footnote: text under the table (default: built from ``df.attrs``, with the rollouts per cell).
         intervals: print each cell's ``[lo, hi]`` and ``n=`` from ``df.attrs`` beside its value (the report's
             tables record them); p-value tables print ``n=`` paired episodes.
@@ -151,6 +164,7 @@ def to_markdown(
     if signed is None:
         signed = df.attrs.get("kind") == "delta"
     pvalue = df.attrs.get("kind") == "pvalue"
+    signed_cols = set(df.attrs.get("signed", ()))
     levels = list(df.index.names) if isinstance(df.index, pd.MultiIndex) else [df.index.name]
     header = [str(n or "run") for n in levels] + [str(c) for c in df.columns]
     col_digits = [int(df.attrs.get("digits", {}).get(c, digits)) for c in df.columns]
@@ -159,7 +173,8 @@ def to_markdown(
         keys = list(i) if isinstance(i, tuple) else [i]
         cells = []
         for col, v, d in zip(df.columns, row, col_digits, strict=True):
-            text = _p_cell(v) if pvalue or col == "p_value" else _cell(v, d, signed)
+            is_p = pvalue or col == "p_value" or str(col).startswith("p_")
+            text = _p_cell(v) if is_p else _cell(v, d, signed or col in signed_cols)
             cells.append(_with_interval(df, i, col, text, d) if intervals else text)
         body.append([*(_index_cell(k) for k in keys), *cells])
     numeric = [False] * len(levels) + [pd.api.types.is_numeric_dtype(df[c]) for c in df.columns]

@@ -7,7 +7,9 @@
   evaluated checkpoint: clean, wrist black-out, third black-out);
 - :func:`delta_table`: differences against a baseline run (percentage points);
 - :func:`mcnemar_table`: exact McNemar p-values of every run against a baseline on their common episodes;
-- :func:`clustered_table`: the pooled columns (Total) against a baseline with start states as clusters.
+- :func:`clustered_table`: the pooled columns (Total) against a baseline with start states as clusters;
+- :func:`across_seeds_table`: a method against its baseline over training seeds (each seed's run against the
+  same seed's baseline).
 
 Rates count completed episodes (:class:`lightning_vrob.metrics.SuccessStat`, as the evaluation callback
 logs them): an episode recorded with an ``error`` (policy error, worker death) has no outcome, is left out of
@@ -26,10 +28,17 @@ from typing import Any
 import pandas as pd
 
 from lightning_vrob.conditions import SHIFT_AXES, VIEW_NAMES, parse_condition
-from lightning_vrob.metrics import DEFAULT_SUFFICIENT_RATIO, SuccessStat, regime
+from lightning_vrob.metrics import (
+    DEFAULT_SUFFICIENT_RATIO,
+    SuccessStat,
+    across_seeds_test,
+    clustered_paired_test,
+    regime,
+)
 from lightning_vrob.report.cells import (
     CollapseCell,
     clustered_cell,
+    clustered_pairs,
     collapse_cell,
     condition_rates,
     mcnemar_cell,
@@ -41,6 +50,7 @@ __all__ = [
     "COLUMN_CONDITIONS",
     "PLACEMENT_ORDER",
     "TABLE_COLUMNS",
+    "across_seeds_table",
     "clustered_table",
     "delta_table",
     "intervention_columns",
@@ -437,5 +447,121 @@ def clustered_table(
             attrs["hi"][key] = {"diff": 100 * res["hi"]}
     out = pd.DataFrame.from_dict(rows, orient="index", columns=["diff", "p_value", "clusters", "n"]).astype(float)
     out.index = pd.MultiIndex.from_tuples(list(rows), names=["run", "cell"]) if rows else out.index
+    out.attrs = attrs
+    return out
+
+
+def _check_seed_groups(runs: Sequence[RunData], groups: Mapping[str, Sequence[tuple[str, str]]]) -> None:
+    names = [r.name for r in runs]
+    if not groups:
+        raise ValueError("groups: expected at least one method with (run, baseline) pairs, got none")
+    for method, pairs in groups.items():
+        if not pairs:
+            raise ValueError(f"groups[{method!r}]: expected at least one (run, baseline) pair, got none")
+        for pair in pairs:
+            if not isinstance(pair, (tuple, list)) or len(pair) != 2:
+                raise ValueError(f"groups[{method!r}]: expected (run, baseline) pairs, got {pair!r}")
+            run, base = pair
+            for name in (run, base):
+                if name not in names:
+                    raise ValueError(f"groups[{method!r}]: no run named {name!r}; the runs are {names}")
+            if run == base:
+                raise ValueError(f"groups[{method!r}]: run {run!r} is paired with itself")
+        seen = [run for run, _ in pairs]
+        if len(set(seen)) != len(seen):
+            raise ValueError(f"groups[{method!r}]: a run appears twice in {seen}")
+
+
+def across_seeds_table(
+    runs: Sequence[RunData],
+    groups: Mapping[str, Sequence[tuple[str, str]]],
+    step: int | None = None,
+    columns: Mapping[str, Sequence[str]] | None = None,
+    *,
+    resamples: int = 100_000,
+) -> pd.DataFrame:
+    """Each method against its baseline over training seeds: does the *procedure* help, not one trained policy.
+
+    :func:`mcnemar_table` and :func:`clustered_table` compare two trained policies; two seeds of one procedure
+    can differ by more than two procedures do. Here every method comes with one ``(run, baseline)`` pair per
+    seed (e.g. ``("sft_swap_s1", "sft_s1")``: the same seed's SFT, evaluated on the same episodes). Per cell:
+
+    - over seeds (:func:`lightning_vrob.metrics.across_seeds_test`): each pair's paired difference on its
+      common episodes is one observation; ``mean`` with its Student-t interval, ``p_seeds`` (one-sample t-test),
+      ``up``/``down`` (seeds above / below 0);
+    - pooled (:func:`lightning_vrob.metrics.clustered_paired_test`): every pair's episodes together, each
+      (pair, start state) a cluster; ``pooled`` with its bootstrap interval and ``p_pooled``. It holds the
+      trained policies fixed (the episodes are the only noise), so it answers "are these runs better than their
+      baselines on these episodes", a narrower question than ``p_seeds``.
+
+    Args:
+        runs: loaded runs, every named run and baseline among them.
+        groups: ``method -> [(run, baseline), ...]``, one pair per seed.
+        step: checkpoint for every run (None: each run's latest).
+        columns: ``cell -> conditions`` (default: every success-table column, Total included).
+        resamples: permutation draws (when not exact) and bootstrap resamples of the pooled test.
+
+    Returns:
+        One row per (method, cell): ``seeds`` (pairs with common episodes), ``up``, ``down``, ``mean`` and
+        ``pooled`` (pp), ``p_seeds``, ``p_pooled``, ``n`` (paired episodes, all pairs), ``per_run`` (each pair's
+        difference in pp); ``attrs["lo"]``/``attrs["hi"]`` hold the intervals of ``mean`` (clipped to
+        [-100, 100]) and ``pooled``, ``attrs["kind"] = "seeds"``. Cells without common episodes in any pair are left out.
+
+    Raises:
+        ValueError: ``groups`` is empty, names a run that is not loaded, pairs a run with itself or lists a
+            run twice for one method; ``step`` is missing in a run.
+    """
+    _check_seed_groups(runs, groups)
+    by_name = {r.name: r for r in runs}
+    cols = dict(COLUMN_CONDITIONS) if columns is None else {str(k): tuple(v) for k, v in columns.items()}
+    frames: dict[str, pd.DataFrame] = {}
+    used: dict[str, int | None] = {}
+    for method_pairs in groups.values():
+        for name in (n for pair in method_pairs for n in pair):
+            if name not in frames:
+                frames[name], used[name] = by_name[name].select(step)
+    order = ["seeds", "up", "down", "mean", "p_seeds", "pooled", "p_pooled", "n", "per_run"]
+    rows: dict[tuple[str, str], dict[str, Any]] = {}
+    attrs: dict[str, Any] = {"kind": "seeds", "step": {}, "lo": {}, "hi": {}, "pairs": {}, "signed": ["mean", "pooled"]}
+    attrs["digits"] = {"seeds": 0, "up": 0, "down": 0, "mean": 1, "pooled": 1, "n": 0}
+    for method, pairs in groups.items():
+        attrs["pairs"][method] = [tuple(p) for p in pairs]
+        for col, conds in cols.items():
+            diffs, a_all, b_all, clusters, per_run = [], [], [], [], []
+            for i, (run, base) in enumerate(pairs):
+                a, b, cl = clustered_pairs(frames[run], frames[base], conds)
+                if not cl:
+                    continue
+                d = (sum(a) - sum(b)) / len(a)
+                diffs.append(d)
+                per_run.append(f"{run} {100 * d:+.1f}")
+                a_all += a
+                b_all += b
+                clusters += [(i, *c) for c in cl]  # a start state of one pair is not the same cluster in another
+            if not diffs:
+                continue
+            seeds = across_seeds_test(diffs)
+            pooled = clustered_paired_test(a_all, b_all, clusters, resamples=resamples)
+            key = (method, col)
+            steps = {used[n] for pair in pairs for n in pair}
+            attrs["step"][key] = steps.pop() if len(steps) == 1 else None
+            rows[key] = {
+                "seeds": seeds["seeds"],
+                "up": seeds["up"],
+                "down": seeds["down"],
+                "mean": 100 * seeds["mean"],
+                "p_seeds": seeds["p_value"],
+                "pooled": 100 * pooled["diff"],
+                "p_pooled": pooled["p_value"],
+                "n": pooled["n"],
+                "per_run": ", ".join(per_run),
+            }
+            # a difference of two rates lies in [-100, 100] pp; the t-interval of 2-3 seeds can reach past it
+            lo, hi = 100 * seeds["lo"], 100 * seeds["hi"]  # nan with one seed: max/min would turn it into +-100
+            attrs["lo"][key] = {"mean": lo if math.isnan(lo) else max(-100.0, lo), "pooled": 100 * pooled["lo"]}
+            attrs["hi"][key] = {"mean": hi if math.isnan(hi) else min(100.0, hi), "pooled": 100 * pooled["hi"]}
+    out = pd.DataFrame.from_dict(rows, orient="index", columns=order)
+    out = out.astype({c: float for c in order if c != "per_run"}) if rows else out
+    out.index = pd.MultiIndex.from_tuples(list(rows), names=["method", "cell"]) if rows else out.index
     out.attrs = attrs
     return out
