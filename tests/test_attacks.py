@@ -207,7 +207,14 @@ def test_validation_errors() -> None:
 
 @pytest.mark.parametrize(
     "module",
-    ["lightning_vrob.attacks", "lightning_vrob.views", "lightning_vrob.callbacks._schedule"],
+    [
+        "lightning_vrob.attacks",
+        "lightning_vrob.views",
+        "lightning_vrob.callbacks._schedule",
+        "lightning_vrob.metrics.success",
+        "lightning_vrob.report.cli",
+        "lightning_vrob.report.markdown",
+    ],
 )
 def test_docstring_examples_run(module: str) -> None:
     import doctest
