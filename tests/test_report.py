@@ -634,6 +634,41 @@ def test_probe_against_closed_loop_reliance(study: list, tmp_path: Path) -> None
         plot_probe_scatter([{"run": "a", "step": 1, "reliance": 0.1}], tmp_path / "x.png", metrics=["val/probe/d_mean"])
 
 
+def test_probe_against_graded_reliance(study: list, tmp_path: Path) -> None:
+    from lightning_vrob.report import (
+        GRADED_RELIANCE,
+        build_tables,
+        graded_probe_correlation,
+        probe_rollout_correlation,
+        probe_rollout_points,
+        write_report,
+    )
+
+    assert GRADED_RELIANCE["reliance_blur_8"] == ("blur_wrist_8", "blur_third_8")
+    pts = probe_rollout_points(study, resamples=200).set_index(["run", "step"])
+    # gray and blur 6 at step 300 only: (S(x_wrist) - S(x_third)) / S(clean)
+    assert pts.loc[("sft", 300), "reliance_gray"] == pytest.approx((9 - 12) / 16)
+    assert pts.loc[("direct_at", 300), "reliance_blur_6"] == pytest.approx((10 - 18) / 18)
+    assert pts[["reliance_gray", "reliance_blur_6"]].notna().sum().tolist() == [2, 2]
+    assert pts["reliance_blur_8"].isna().all()
+    graded = graded_probe_correlation(pts.reset_index())
+    assert set(graded.index.get_level_values("reliance")) == {"reliance_gray", "reliance_blur_6"}
+    assert graded["n"].le(2).all() and graded["rho"].isna().all()  # <= two checkpoints: no ranking to report
+    # four checkpoints whose blur-8 reliance falls as a probe value rises: rho = -1 over n = 4
+    synth = pd.DataFrame({"run": list("abcd"), "step": 1, "reliance": 0.0, "reliance_blur_8": [0.4, 0.3, 0.2, -0.1],
+                          "val/probe/grad_share_third": [0.1, 0.2, 0.3, 0.4]})  # fmt: skip
+    one = graded_probe_correlation(synth)
+    assert list(one.index) == [("reliance_blur_8", "val/probe/grad_share_third")]
+    assert one.iloc[0]["rho"] == pytest.approx(-1.0) and one.iloc[0]["n"] == 4
+    with pytest.raises(ValueError, match=r"reliance: expected 'reliance' or one of \['reliance_gray'"):
+        probe_rollout_correlation(synth, reliance="clean")
+    md = build_tables(study, resamples=200).markdown()
+    assert "## Offline probe vs graded closed-loop reliance" in md and "| reliance_gray   |" in md
+    written = write_report(study, tmp_path / "rep", plots=False, resamples=200)
+    csv = pd.read_csv(written["probe_correlation_graded.csv"])
+    assert list(csv.columns[:3]) == ["reliance", "metric", "rho"] and len(csv) == 6
+
+
 def test_a_checkpoint_two_runs_share_counts_once(study: list, tmp_path: Path) -> None:
     from lightning_vrob.report import build_tables, probe_rollout_correlation, probe_rollout_points
 

@@ -18,7 +18,7 @@ From one or more run directories (:mod:`lightning_vrob.report.loading` says what
   difference with a Student-t interval over seeds (a procedure's effect) and the pooled paired test;
 - the offline probe against the closed-loop reliance ``(S(blackout_wrist) - S(blackout_third)) / S(clean)``
   over all checkpoints of all runs: :func:`probe_rollout_points`, :func:`probe_rollout_correlation`
-  (Spearman, Fisher-z interval, n);
+  (Spearman, Fisher-z interval, n), and :func:`graded_probe_correlation` against the gray / blur reliance;
 - plots through :mod:`lightning_vrob.plots`: the reliance map of all runs and one per run (Fig. 2 style),
   per-checkpoint curves with interval bands (:func:`run_history`), the probe-vs-rollout scatter.
 
@@ -46,7 +46,9 @@ from lightning_vrob.report.curves import (
 from lightning_vrob.report.loading import ROLLOUT_FIELDS, RunData, load_run, load_runs, read_rollouts_jsonl
 from lightning_vrob.report.markdown import to_markdown
 from lightning_vrob.report.probe import (
+    GRADED_RELIANCE,
     PROBE_METRICS,
+    graded_probe_correlation,
     probe_rollout_correlation,
     probe_rollout_points,
     spearman_interval,
@@ -69,6 +71,7 @@ from lightning_vrob.report.tables import (
 __all__ = [
     "COLUMN_CONDITIONS",
     "CURVE_METRICS",
+    "GRADED_RELIANCE",
     "PLACEMENT_ORDER",
     "PROBE_METRICS",
     "ROLLOUT_FIELDS",
@@ -84,6 +87,7 @@ __all__ = [
     "curve_keys",
     "curve_metrics",
     "delta_table",
+    "graded_probe_correlation",
     "histories",
     "intervention_columns",
     "intervention_rates",

@@ -16,7 +16,12 @@ from lightning_vrob.plots import plot_curves, plot_probe_scatter, plot_reliance_
 from lightning_vrob.report.curves import curve_keys, histories, reliance_inputs
 from lightning_vrob.report.loading import RunData
 from lightning_vrob.report.markdown import to_markdown
-from lightning_vrob.report.probe import PROBE_METRICS, probe_rollout_correlation, probe_rollout_points
+from lightning_vrob.report.probe import (
+    PROBE_METRICS,
+    graded_probe_correlation,
+    probe_rollout_correlation,
+    probe_rollout_points,
+)
 from lightning_vrob.report.tables import (
     across_seeds_table,
     clustered_table,
@@ -42,6 +47,8 @@ class ReportTables:
         probe_points: checkpoints with probe metrics and closed-loop reliance
             (:func:`~lightning_vrob.report.probe.probe_rollout_points`).
         probe_correlation: :func:`~lightning_vrob.report.probe.probe_rollout_correlation` of ``probe_points``.
+        probe_graded: the same against the graded (gray, blur) reliance columns
+            (:func:`~lightning_vrob.report.probe.graded_probe_correlation`; empty without graded rollouts).
         baseline: the baseline run name, or None.
         deltas: Table 1 minus the baseline (with ``baseline``).
         pvalues: exact McNemar p-values of Table 1's columns against the baseline (with ``baseline``).
@@ -59,6 +66,7 @@ class ReportTables:
     placement: pd.DataFrame
     probe_points: pd.DataFrame
     probe_correlation: pd.DataFrame
+    probe_graded: pd.DataFrame = dataclasses.field(default_factory=pd.DataFrame)
     baseline: str | None = None
     deltas: pd.DataFrame | None = None
     pvalues: pd.DataFrame | None = None
@@ -82,6 +90,7 @@ class ReportTables:
             (f"## View interventions, paired tests vs {b} (exact McNemar p)", self.intervention_pvalues),
             ("## Attack placement", self.placement if not self.placement.empty else None),
             ("## Offline probe vs closed-loop reliance", _correlation_view(self)),
+            ("## Offline probe vs graded closed-loop reliance", _correlation_view(self, graded=True)),
         ]
         parts = []
         for head, table in sections:
@@ -92,19 +101,27 @@ class ReportTables:
         return "\n".join(parts[1:])
 
 
-def _correlation_view(t: ReportTables) -> pd.DataFrame | None:
-    """The correlation table as printed: rho with its interval and n in ``attrs``, and the p-value."""
-    corr = t.probe_correlation
+def _correlation_view(t: ReportTables, graded: bool = False) -> pd.DataFrame | None:
+    """A correlation table as printed: rho with its interval and n in ``attrs``, and the p-value."""
+    corr = t.probe_graded if graded else t.probe_correlation
     if corr.empty:
         return None
     out = corr[["rho", "p_value"]].copy()
     skipped = t.probe_points.attrs.get("skipped", [])
     runs = t.probe_points["run"].nunique()
-    note = (
-        "Spearman rank correlation over all checkpoints of all runs between each probe metric (CSV log, same "
-        "validation) and the closed-loop reliance (S(blackout_wrist) - S(blackout_third)) / S(clean), "
-        f"[95 % Fisher-z interval] and n checkpoints ({runs} run(s))."
-    )
+    if graded:
+        note = (
+            "Spearman rank correlation between each probe metric and a graded closed-loop reliance, "
+            "(S(x_wrist) - S(x_third)) / S(clean) for x = gray (the view replaced by its mean colour) or blur of "
+            "strength k, over the checkpoints evaluated under that pair (the study: the final ones), [95 % "
+            f"Fisher-z interval] and n checkpoints ({runs} run(s) with black-outs)."
+        )
+    else:
+        note = (
+            "Spearman rank correlation over all checkpoints of all runs between each probe metric (CSV log, same "
+            "validation) and the closed-loop reliance (S(blackout_wrist) - S(blackout_third)) / S(clean), "
+            f"[95 % Fisher-z interval] and n checkpoints ({runs} run(s))."
+        )
     if skipped:
         note += f" Left out (S(clean) = 0): {', '.join(skipped)}."
     shared = t.probe_points.attrs.get("shared", [])
@@ -164,6 +181,7 @@ def build_tables(
         placement=placement_table(runs, at_views, sufficient_ratio=sufficient_ratio, resamples=resamples),
         probe_points=points,
         probe_correlation=probe_rollout_correlation(points, probe_metrics),
+        probe_graded=graded_probe_correlation(points, probe_metrics),
         baseline=baseline,
         notes=[n for run in runs for n in run.notes],
     )
@@ -225,7 +243,8 @@ def write_report(
     ``interventions_pvalues.csv``; with ``across_seeds``: ``seeds.csv`` (per method and cell: ``mean`` and
     ``pooled`` in pp with ``lo_``/``hi_``, ``p_seeds``, ``p_pooled``, ``up``, ``down``, ``per_run``);
     ``interventions.csv`` (Table 3) when any run has view interventions;
-    ``placement.csv`` (Table 7); ``probe_rollout.csv`` and ``probe_correlation.csv`` when a checkpoint has both;
+    ``placement.csv`` (Table 7); ``probe_rollout.csv`` and ``probe_correlation.csv`` when a checkpoint has both
+    (``probe_correlation_graded.csv``: against the gray / blur reliance, where graded rollouts exist);
     plots unless ``plots=False``: ``reliance_map.png`` (all runs), ``maps/<run>.png`` (one per run with view
     interventions, Fig. 2 style), ``success_profile.png`` (Table 1 as bars with Wilson intervals, when a run has
     rollouts of its columns), ``curves.png`` (per checkpoint, interval bands), ``probe_scatter.png``.
@@ -267,6 +286,7 @@ def write_report(
         t.probe_points.to_csv(out / "probe_rollout.csv", index=False)
         written["probe_rollout.csv"] = out / "probe_rollout.csv"
     put("probe_correlation.csv", t.probe_correlation, raw=True)
+    put("probe_correlation_graded.csv", t.probe_graded, raw=True)
     if plots:
         step, ratio = options.get("step"), options.get("sufficient_ratio", DEFAULT_SUFFICIENT_RATIO)
         written.update(_write_plots(runs, out, t, step, ratio))

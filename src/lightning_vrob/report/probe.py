@@ -7,6 +7,11 @@ shares grow), and the probe metrics are the values the run's CSV log holds for t
 (:meth:`~lightning_vrob.report.loading.RunData.metric_at`). :func:`probe_rollout_correlation` gives the
 Spearman rank correlation of each probe metric with the reliance over all those checkpoints, with a 95 %
 interval and n.
+
+Black-out reliance is 0 whenever a policy fails without either view, which leaves a correlation little to rank.
+The graded interventions give a second closed-loop reading where they were evaluated (in the study, the final
+checkpoints): ``reliance_gray``, ``reliance_blur_<k>`` = ``(S(x_wrist) - S(x_third)) / S(clean)`` of the
+corresponding pair (:data:`GRADED_RELIANCE`), correlated by :func:`graded_probe_correlation`.
 """
 
 from __future__ import annotations
@@ -18,10 +23,18 @@ from typing import Any
 
 import pandas as pd
 
+from lightning_vrob.conditions import DEFAULT_BLUR_STRENGTHS
 from lightning_vrob.report.cells import collapse_cell, pooled_cell
 from lightning_vrob.report.loading import RunData
 
-__all__ = ["PROBE_METRICS", "probe_rollout_correlation", "probe_rollout_points", "spearman_interval"]
+__all__ = [
+    "GRADED_RELIANCE",
+    "PROBE_METRICS",
+    "graded_probe_correlation",
+    "probe_rollout_correlation",
+    "probe_rollout_points",
+    "spearman_interval",
+]
 
 PROBE_METRICS: tuple[str, ...] = (
     "val/probe/grad_share_third",
@@ -29,6 +42,26 @@ PROBE_METRICS: tuple[str, ...] = (
     "val/probe/d_mean",
 )
 """Offline probe metrics compared with the closed-loop reliance (those a run did not log are skipped)."""
+
+GRADED_RELIANCE: dict[str, tuple[str, str]] = {
+    "reliance_gray": ("gray_wrist", "gray_third"),
+    **{f"reliance_blur_{k:g}": (f"blur_wrist_{k:g}", f"blur_third_{k:g}") for k in DEFAULT_BLUR_STRENGTHS if k > 0},
+}
+"""Graded closed-loop reliance columns of :func:`probe_rollout_points`: ``name -> (wrist-side condition,
+third-side condition)``, read as ``(S(wrist-side) - S(third-side)) / S(clean)`` (positive: corrupting the third
+view costs more), the black-out reliance's sign."""
+
+_POINT_COLUMNS = (
+    "run",
+    "step",
+    "clean",
+    "blackout_third",
+    "blackout_wrist",
+    "n",
+    "reliance",
+    "reliance_lo",
+    "reliance_hi",
+)
 
 
 def probe_rollout_points(
@@ -56,9 +89,10 @@ def probe_rollout_points(
         seed: bootstrap seed.
 
     Returns:
-        Columns ``run, step, clean, blackout_third, blackout_wrist, n, reliance, reliance_lo, reliance_hi`` and
-        one per metric; rates are fractions, ``n`` the episodes paired under the three conditions, the interval
-        the paired bootstrap of :func:`lightning_vrob.metrics.collapse_index_interval` (negated).
+        Columns ``run, step, clean, blackout_third, blackout_wrist, n, reliance, reliance_lo, reliance_hi``, the
+        :data:`GRADED_RELIANCE` columns (nan where the checkpoint lacks either condition of the pair) and one per
+        metric; rates are fractions, ``n`` the episodes paired under the three conditions, the interval the
+        paired bootstrap of :func:`lightning_vrob.metrics.collapse_index_interval` (negated).
     """
     rows: list[dict[str, Any]] = []
     skipped: list[str] = []
@@ -76,6 +110,9 @@ def probe_rollout_points(
             ci = collapse_cell(df, resamples=resamples, seed=seed)
             row: dict[str, Any] = {"run": run.name, "step": int(step), **rates, "n": ci.n}
             row.update(reliance=-ci.value, reliance_lo=-ci.hi, reliance_hi=-ci.lo)
+            for name, (wrist_side, third_side) in GRADED_RELIANCE.items():
+                w, t = pooled_cell(df, [wrist_side]).rate, pooled_cell(df, [third_side]).rate
+                row[name] = (w - t) / rates["clean"] if math.isfinite(w) and math.isfinite(t) else math.nan
             row.update({m: run.metric_at(m, int(step)) for m in metrics})
             probe = [float(row[m]) for m in metrics]
             if probe and all(math.isfinite(v) for v in probe):
@@ -86,8 +123,7 @@ def probe_rollout_points(
                     continue
                 seen.append((counts, probe, f"{run.name}@{step}"))
             rows.append(row)
-    cols = ["run", "step", "clean", "blackout_third", "blackout_wrist", "n", "reliance", "reliance_lo", "reliance_hi"]
-    out = pd.DataFrame(rows, columns=[*cols, *metrics])
+    out = pd.DataFrame(rows, columns=[*_POINT_COLUMNS, *GRADED_RELIANCE, *metrics])
     out.attrs = {"skipped": skipped, "shared": shared}
     return out
 
@@ -141,7 +177,11 @@ def spearman_interval(x: Sequence[float], y: Sequence[float], confidence: float 
 
 
 def probe_rollout_correlation(
-    points: pd.DataFrame, metrics: Sequence[str] | None = None, confidence: float = 0.95
+    points: pd.DataFrame,
+    metrics: Sequence[str] | None = None,
+    confidence: float = 0.95,
+    *,
+    reliance: str = "reliance",
 ) -> pd.DataFrame:
     """Spearman rank correlation of each probe metric with the closed-loop reliance over all checkpoints.
 
@@ -149,18 +189,44 @@ def probe_rollout_correlation(
         points: :func:`probe_rollout_points` output (all runs' checkpoints together).
         metrics: the metrics to correlate (None: every metric column of ``points``).
         confidence: of the interval.
+        reliance: the closed-loop column (``"reliance"``: black-outs; or a :data:`GRADED_RELIANCE` name).
 
     Returns:
         Indexed by metric: ``rho``, ``lo``, ``hi``, ``n`` (checkpoints with both values), ``p_value``
         (:func:`spearman_interval`). Metrics with no value anywhere are left out.
+
+    Raises:
+        ValueError: ``reliance`` is not a reliance column of ``points``.
     """
-    fixed = {"run", "step", "clean", "blackout_third", "blackout_wrist", "n", "reliance", "reliance_lo", "reliance_hi"}
+    if reliance not in ("reliance", *GRADED_RELIANCE) or reliance not in points.columns:
+        raise ValueError(f"reliance: expected 'reliance' or one of {list(GRADED_RELIANCE)}, got {reliance!r}")
+    fixed = {*_POINT_COLUMNS, *GRADED_RELIANCE}
     names = [c for c in points.columns if c not in fixed] if metrics is None else list(metrics)
     rows = {}
     for m in names:
         if m not in points.columns or points[m].isna().all():
             continue
-        rows[m] = spearman_interval(points[m].tolist(), points["reliance"].tolist(), confidence)
+        rows[m] = spearman_interval(points[m].tolist(), points[reliance].tolist(), confidence)
     out = pd.DataFrame.from_dict(rows, orient="index", columns=["rho", "lo", "hi", "n", "p_value"])
     out.index.name = "metric"
     return out
+
+
+def graded_probe_correlation(
+    points: pd.DataFrame, metrics: Sequence[str] | None = None, confidence: float = 0.95
+) -> pd.DataFrame:
+    """:func:`probe_rollout_correlation` against every graded reliance column that has values.
+
+    Returns:
+        Indexed by ``(reliance, metric)``: ``rho``, ``lo``, ``hi``, ``n``, ``p_value``; empty when no checkpoint
+        has a graded pair.
+    """
+    parts = {}
+    for name in GRADED_RELIANCE:
+        if name in points.columns and points[name].notna().any():
+            parts[name] = probe_rollout_correlation(points, metrics, confidence, reliance=name)
+    if not parts:
+        empty = pd.DataFrame(columns=["rho", "lo", "hi", "n", "p_value"], dtype=float)
+        empty.index = pd.MultiIndex.from_tuples([], names=["reliance", "metric"])
+        return empty
+    return pd.concat(parts, names=["reliance", "metric"])
