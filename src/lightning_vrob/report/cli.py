@@ -109,9 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--out",
         metavar="DIR",
         default=None,
-        help="write table.md, table.csv, interventions.csv, placement.csv, deltas.csv, pvalues.csv, "
-        "probe_rollout.csv, probe_correlation.csv, reliance_map.png, maps/<run>.png, curves.png, probe_scatter.png "
-        "here (those the runs have data for)",
+        help="write table.md, table.csv, interventions.csv, placement.csv, deltas.csv, pvalues.csv, clustered.csv, "
+        "seeds.csv, probe_rollout.csv, probe_correlation.csv, probe_correlation_graded.csv, reliance_map.png, "
+        "maps/<run>.png, success_profile.png, curves.png, probe_scatter.png here (those the runs have data for)",
     )
     p.add_argument("--no-plots", action="store_true", help="with --out: skip the PNG plots")
     p.add_argument(
