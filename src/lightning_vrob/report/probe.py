@@ -24,6 +24,7 @@ from typing import Any
 import pandas as pd
 
 from lightning_vrob.conditions import DEFAULT_BLUR_STRENGTHS
+from lightning_vrob.metrics import collapse_index
 from lightning_vrob.report.cells import collapse_cell, pooled_cell
 from lightning_vrob.report.loading import RunData
 
@@ -112,7 +113,8 @@ def probe_rollout_points(
             row.update(reliance=-ci.value, reliance_lo=-ci.hi, reliance_hi=-ci.lo)
             for name, (wrist_side, third_side) in GRADED_RELIANCE.items():
                 w, t = pooled_cell(df, [wrist_side]).rate, pooled_cell(df, [third_side]).rate
-                row[name] = (w - t) / rates["clean"] if math.isfinite(w) and math.isfinite(t) else math.nan
+                finite = math.isfinite(w) and math.isfinite(t)  # the pair read as black-outs (one formula owner)
+                row[name] = -collapse_index(rates["clean"], t, w) if finite else math.nan
             row.update({m: run.metric_at(m, int(step)) for m in metrics})
             probe = [float(row[m]) for m in metrics]
             if probe and all(math.isfinite(v) for v in probe):
