@@ -23,7 +23,7 @@ from typing import Any
 
 import pandas as pd
 
-from lightning_vrob.conditions import DEFAULT_BLUR_STRENGTHS
+from lightning_vrob.conditions import DEFAULT_BLUR_STRENGTHS, format_strength
 from lightning_vrob.metrics import collapse_index
 from lightning_vrob.report.cells import collapse_cell, pooled_cell
 from lightning_vrob.report.loading import RunData
@@ -46,7 +46,11 @@ PROBE_METRICS: tuple[str, ...] = (
 
 GRADED_RELIANCE: dict[str, tuple[str, str]] = {
     "reliance_gray": ("gray_wrist", "gray_third"),
-    **{f"reliance_blur_{k:g}": (f"blur_wrist_{k:g}", f"blur_third_{k:g}") for k in DEFAULT_BLUR_STRENGTHS if k > 0},
+    **{
+        f"reliance_blur_{format_strength(k)}": (f"blur_wrist_{format_strength(k)}", f"blur_third_{format_strength(k)}")
+        for k in DEFAULT_BLUR_STRENGTHS
+        if k > 0
+    },
 }
 """Graded closed-loop reliance columns of :func:`probe_rollout_points`: ``name -> (wrist-side condition,
 third-side condition)``, read as ``(S(wrist-side) - S(third-side)) / S(clean)`` (positive: corrupting the third
