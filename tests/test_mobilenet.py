@@ -132,9 +132,7 @@ def test_weights_errors_name_the_problem(tmp_path: Path, monkeypatch) -> None:
 def test_model_build_without_weights_fails_with_the_install_command(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setattr(mn.torch.hub, "get_dir", lambda: str(tmp_path / "hub"))
     calls = _no_subprocess(monkeypatch)
-    with pytest.raises(
-        WeightsUnavailableError, match=r"python -m lightning_vrob\.backbones\.mobilenet --fetch-weights"
-    ):
+    with pytest.raises(WeightsUnavailableError, match=r"vrob-weights --fetch-weights"):
         MobileNetBackbone(hidden_size=32, image_size=64, cache_dir=tmp_path / "empty")
     assert calls == []
 
@@ -272,20 +270,33 @@ def test_same_interface_as_small_cnn() -> None:
         bb.encoder("left")
 
 
-def _run_module(cache: Path, tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
-    """The documented command, as the set-up script runs it (a fresh interpreter with `-m`)."""
-    cmd = [sys.executable, "-m", "lightning_vrob.backbones.mobilenet", "--cache-dir", str(cache), *args]
+def _console_script() -> Path:
+    """The installed ``vrob-weights`` (pyproject's ``[project.scripts]``), next to this interpreter."""
+    script = Path(sys.executable).parent / "vrob-weights"
+    if not script.is_file():
+        pytest.fail(f"{script} is not installed: re-run `pip install -e .` (or scripts/setup.sh)")
+    return script
+
+
+def _run_module(cache: Path, tmp_path: Path, *args: str, as_module: bool = False) -> subprocess.CompletedProcess:
+    """The documented command, as the set-up script runs it: the console script (or `python -m` the module)."""
+    prog = [sys.executable, "-m", "lightning_vrob.backbones.mobilenet"] if as_module else [str(_console_script())]
     env = {**os.environ, "TORCH_HOME": str(tmp_path / "hub")}
-    return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    return subprocess.run(
+        [*prog, "--cache-dir", str(cache), *args], capture_output=True, text=True, env=env, timeout=120
+    )
 
 
-def test_documented_command_runs_as_a_module(tmp_path: Path) -> None:
+@pytest.mark.parametrize("as_module", [False, True], ids=["vrob-weights", "python-m"])
+def test_documented_command_runs(tmp_path: Path, as_module: bool) -> None:
     # As `__main__` the file is executed a second time after the package import; that once registered the backbone
     # twice and crashed, so the set-up script only printed a warning and CI skipped every pretrained test.
     cache = tmp_path / "cache"
-    missing = _run_module(cache, tmp_path)
+    missing = _run_module(cache, tmp_path, as_module=as_module)
     assert missing.returncode == 1 and "Traceback" not in missing.stderr, missing.stderr
     assert f"{FETCH_COMMAND} --cache-dir {cache}" in missing.stderr
+    if not as_module:  # the documented command is the one without runpy's "found in sys.modules" warning
+        assert "RuntimeWarning" not in missing.stderr, missing.stderr
 
 
 def test_documented_command_fetches_from_a_wheel(tmp_path: Path, weights_path: Path) -> None:
