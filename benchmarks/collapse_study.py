@@ -35,8 +35,9 @@ come; git ignores the checkpoints). A finished training run is skipped (an inter
 skips the episodes already there; the sweep's choice is frozen in ``<out>/severity.json`` once the sweep is
 complete. The checkpoints that still have work are kept weights-only in ``<out>/stash`` (committed, 1.9 MB each) and
 restored from there on a fresh clone; one that is lost anyway is rebuilt: its run is trained again and must
-reproduce its recorded training log value for value before its episodes continue (:func:`rebuild`). After
-every job the report (:func:`lightning_vrob.report.write_report`: Tables 1/3/7, McNemar against SFT, reliance maps,
+reproduce its recorded training log value for value before its episodes continue (:func:`rebuild`). A job with
+nothing left (a copied checkpoint, the frozen sweep) is skipped; after every job that ran, and once at the end, the
+report (:func:`lightning_vrob.report.write_report`: Tables 1/3/7, McNemar against SFT, reliance maps,
 curves, probe-vs-rollout Spearman) is rebuilt in ``<out>/report`` and ``<out>/summary.json`` is rewritten
 atomically, with the remaining-time estimate.
 
@@ -1023,8 +1024,9 @@ def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | N
     sync_stash(jobs, p)  # what an interrupted process left unstashed
     t_start, worked = time.perf_counter(), 0
     for i, job in enumerate(jobs):
-        s, e = remaining(job, p)
-        if not (s or e) and job.kind not in ("copy", "sweep"):
+        # A done job is skipped, a copy or the finished sweep too: each job run ends with a full report (~1.5 min),
+        # so re-running the no-op ones cost every resume ~10 min before its first rollout
+        if is_done(job, p):
             continue
         partner = partner_for(jobs, i, p) if job.kind == "train" and a.parallel_train > 1 else None
         if partner is not None:
@@ -1046,8 +1048,8 @@ def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | N
               f"left", flush=True)  # fmt: skip
         if a.max_jobs is not None and worked >= a.max_jobs:
             break
-    report(p, runs, {"finished": worked and i == len(jobs) - 1, "elapsed_s": round(time.perf_counter() - t_start),
-                     "clock": clock.state()})  # fmt: skip
+    finished = all(is_done(j, p) for j in jobs)
+    report(p, runs, {"finished": finished, "elapsed_s": round(time.perf_counter() - t_start), "clock": clock.state()})
     print(f"[done] {time.perf_counter() - t_start:.0f} s; report in {p.out / 'report'}", flush=True)
     return 0
 

@@ -307,11 +307,12 @@ def test_quick_study_runs_every_stage(study, tmp_path, capsys):
     table = (quick / "report" / "table.md").read_text()
     assert "sft_swap_s0" in table and "Attack placement" in table and "global_step" not in table
     assert summary["seen"]["sft_s0@300"]["n"] == 1
-    # a rerun finds everything done: no training, no episode
+    # a rerun finds everything done: no job runs (copies and the sweep included), no training, no episode
     capsys.readouterr()
     kinds.clear()
     assert study.main(argv, on_job=lambda j: kinds.append(j.kind)) == 0
-    assert "[train]" not in capsys.readouterr().out and set(kinds) <= {"copy", "sweep"}
+    assert "[train]" not in capsys.readouterr().out and kinds == []
+    assert json.loads((quick / "summary.json").read_text())["progress"]["finished"] is True
     # a fresh clone: the records came with it, the checkpoints (git-ignored) did not. Direct AT's last final episode
     # is still to do: the run is trained again, reproduces its log, and only that episode is rolled out. Direct AT
     # was trained in the second process beside SFT; the rebuild trains it alone, in this one: the same log value
