@@ -513,7 +513,9 @@ def plan(p: Protocol, runs: Sequence[Run]) -> list[Job]:
     # suffice here: read before the finals)
     groups = [[r for r in first_runs(0) + control_runs() if r.key in keys]]
     groups += [[r for r in first_runs(s) if r.key in keys] for s in range(1, p.seeds)]
-    groups += [[r] for r in other_runs() if r.key in keys]
+    # the other runs as one group: every one's black-outs (collapse or not; Table 7's placement pair) before any of
+    # their finals, which take ~4x as many episodes
+    groups.append([r for r in other_runs() if r.key in keys])
     last, earlier = p.steps, [s for s in p.eval_steps if s != p.steps]
     jobs: list[Job] = []
     for group in groups:

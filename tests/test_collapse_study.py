@@ -98,6 +98,8 @@ def test_plan_finishes_the_main_comparison_first(study, tmp_path):
     assert labels.index("final sft_swap_s0 @5000 final") < labels.index("eval sft_s0 @4000 views")
     assert labels.index("eval sft_swap_s0 @4000 views") < labels.index("train sft_s1")
     assert labels[-1] == "eval direct_at4_s0 @4000 views"
+    # the other runs: every one's black-outs (the attack-placement pair's too) before any of their finals
+    assert labels.index("eval direct_at4_s0 @5000 views") < labels.index("final sft_at_s0 @5000 final")
     assert len(labels) == len(set(labels))
     # an SFT->X run alone still trains its parent first
     only = [j.label for j in study.plan(p, [r for r in study.all_runs(1) if r.key == "sft_swap_s0"])]
