@@ -6,7 +6,7 @@ Every option is documented in ``--help``; defaults are the paper's (Tables 6-7).
 
     python recipes/qwen_pi.py --config recipes/configs/sft.yaml            # SFT 30k
     python recipes/qwen_pi.py --config recipes/configs/direct_at.yaml      # Direct AT 30k
-    python recipes/qwen_pi.py --config recipes/configs/cpu_demo.yaml       # tiny offline demo, ~10 min on 2 cores
+    python recipes/qwen_pi.py --config recipes/configs/cpu_demo.yaml       # CPU testbed (small CNN), ~50 min on 2 cores
 
 Resume any run with ``--train.ckpt_path last``; multi-GPU with ``--train.devices 4 --train.strategy ddp``.
 """

@@ -48,6 +48,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lightning_vrob._cache import cache_root
 from lightning_vrob._checks import is_int
 from lightning_vrob.backbones.cnn import SmallCNNBackbone, check_fusion_sizes, init_query_fusion
 from lightning_vrob.backbones.registry import register_backbone
@@ -100,9 +101,8 @@ class WeightsUnavailableError(RuntimeError):
 
 # ---------------------------------------------------------------------------------------------- weights file
 def default_cache_dir() -> Path:
-    """``$VROB_CACHE`` if set, else ``~/.cache/lightning_vrob``."""
-    env = os.environ.get("VROB_CACHE")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "lightning_vrob"
+    """Where the weights file goes: the cache root, ``$VROB_CACHE`` if set, else ``~/.cache/lightning_vrob``."""
+    return cache_root()
 
 
 def _sha256(path: Path) -> str:

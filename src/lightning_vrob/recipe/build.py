@@ -17,6 +17,7 @@ from typing import Any
 import torch
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint
 
+from lightning_vrob._cache import cache_root
 from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import ALL_LIBERO_SUITES, parse_condition
 from lightning_vrob.recipe.config import (
@@ -161,6 +162,11 @@ class DataPlan:
     paths: list[Path] = field(default_factory=list)
 
 
+def demo_cache_root(data: DataConfig) -> Path:
+    """``data.cache_dir``, or ``demos`` under the library's cache root (``$VROB_CACHE`` or ~/.cache/lightning_vrob)."""
+    return resolve_path(data.cache_dir) if data.cache_dir is not None else cache_root() / "demos"
+
+
 def demo_cache_dir(data: DataConfig, suite: str) -> Path:
     """Cache folder of generated demos: one per suite, frame size, init-state choice and noise level."""
     name = f"{suite}_{data.frame_size}px"
@@ -168,7 +174,7 @@ def demo_cache_dir(data: DataConfig, suite: str) -> Path:
         name += "_inits" + "-".join(str(i) for i in data.init_states[:3]) + f"_n{len(data.init_states)}"
     if data.action_noise:
         name += f"_dart{data.action_noise:g}"
-    return resolve_path(data.cache_dir) / name
+    return demo_cache_root(data) / name
 
 
 def plan_data(data: DataConfig, rollout: RolloutConfig, seed: int) -> DataPlan:
@@ -194,7 +200,7 @@ def plan_data(data: DataConfig, rollout: RolloutConfig, seed: int) -> DataPlan:
                 )
             )
     elif data.source == "synthetic":
-        out = resolve_path(data.cache_dir) / f"synthetic_{data.episodes_per_task}x{data.frame_size}"
+        out = demo_cache_root(data) / f"synthetic_{data.episodes_per_task}x{data.frame_size}"
         plan.paths = [out / "synthetic_pick_demo.hdf5"]
     else:
         plan.paths = [resolve_path(data.source)]

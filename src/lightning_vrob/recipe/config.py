@@ -35,7 +35,8 @@ class DataConfig:
         action_noise: ``generate`` with DART-style noise injection: executed action = expert action + Gaussian
             noise of this std on the arm dimensions; the stored label is the clean expert action (0: off).
         frame_size: stored frame size for ``generate``/``synthetic`` (paper: 224 raw frames).
-        cache_dir: where generated demos are cached (reused between runs).
+        cache_dir: where generated demos are cached (reused between runs; null: ``demos`` under the cache root,
+            ``$VROB_CACHE`` if set, else ``~/.cache/lightning_vrob``).
         batch_size: per-device batch size (paper: 32).
         num_workers: DataLoader workers.
         val_fraction: fraction of episodes held out for validation (split by episode).
@@ -59,7 +60,7 @@ class DataConfig:
     init_states: list[int] | None = None
     action_noise: float = 0.0
     frame_size: int = 224
-    cache_dir: str = "~/.cache/lightning_vrob/demos"
+    cache_dir: str | None = None
     batch_size: int = 32
     num_workers: int = 4
     val_fraction: float = 0.05
