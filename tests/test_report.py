@@ -727,3 +727,34 @@ def test_cli_study_outputs(study: list, tmp_path: Path, capsys) -> None:
         with pytest.raises(SystemExit):
             main([str(study[0].path), *bad])
         assert re.search(msg, capsys.readouterr().err), bad
+
+
+def test_plots_with_many_runs_keep_runs_apart(tmp_path: Path) -> None:
+    """A study has more runs than tab10 has colours: each run's series must stay distinguishable and the
+    Table-1 figure bounded in size (it was 56 in wide for 16 runs before it was capped)."""
+    from PIL import Image
+
+    from lightning_vrob.plots import _series, plot_probe_scatter, plot_success_profile
+
+    styles = [(tuple(s["color"]), s["marker"], s["ls"]) for s in map(_series, range(40))]
+    assert len(set(styles)) == 40
+    runs = [f"run{i}" for i in range(16)]
+    cols = ["Original", "Camera", "Robot", "Language", "Light", "Background", "Noise", "Layout", "Total"]
+    rates = {r: {c: (i + j) % 10 / 10 for j, c in enumerate(cols)} for i, r in enumerate(runs)}
+    png = plot_success_profile(rates, tmp_path / "p.png")
+    w, h = Image.open(png).size
+    assert w <= 2400 and h < 600  # 24 in at 100 dpi
+    pts = [
+        {
+            "run": r,
+            "step": 1000 * k,
+            "reliance": -i / 16,
+            "val/probe/grad_share_third": (i + k) / 20,
+            "val/probe/d_mean": k / 10,
+        }
+        for i, r in enumerate(runs)
+        for k in (1, 2)
+    ]
+    # one legend for all panels, below them: two panels, each with every run, must not raise or duplicate
+    png = plot_probe_scatter(pts, tmp_path / "s.png", metrics=["val/probe/grad_share_third", "val/probe/d_mean"])
+    assert png.read_bytes()[:8] == PNG_MAGIC

@@ -68,6 +68,18 @@ def _color(i: int) -> Any:
     return colormaps["tab10"](i % 10)
 
 
+# A study has more runs than tab10 has colours (14 in v2): past the first ten, colour repeats, so the series are
+# told apart by marker and line style too. Every plot that draws one series per run takes its style from here.
+_SERIES_MARKERS = ("o", "s", "D", "^")
+_SERIES_LINES = ("-", "--", ":", "-.")
+
+
+def _series(i: int) -> dict[str, Any]:
+    """Colour, marker and line style of the i-th run's series (unique for i < 40)."""
+    cycle = (i // 10) % len(_SERIES_MARKERS)
+    return {"color": _color(i), "marker": _SERIES_MARKERS[cycle], "ls": _SERIES_LINES[cycle]}
+
+
 def _finite(x: Any) -> bool:
     try:
         return x is not None and math.isfinite(float(x))
@@ -204,8 +216,8 @@ def plot_reliance_map(
             regimes[name] = regime_of(r["clean"], r["blackout_third"], r["blackout_wrist"], sufficient_ratio)
     if single:
         fig, axes = _figure(10.0, 4.8, 1, 2, width_ratios=[1, 1.15])
-    else:
-        fig, axes = _figure(7.2, 5.6)
+    else:  # the legend (one row per policy) goes right of the square map, wide enough for the regime labels
+        fig, axes = _figure(5.6 + 2.6 * (1 + len(series) // 22), 5.6)
     ax = axes[0, 0]
     clean0 = series.get("", {}).get("clean") if single else None
     if threshold is not None:
@@ -222,10 +234,11 @@ def plot_reliance_map(
 
     handles = []  # one policy: its regime goes into the title
     for i, (name, r) in enumerate(series.items()):
-        _draw_policy_on_map(ax, r, pairs[name], ivs.get(name) or {}, _color(i))
+        st = _series(i)
+        _draw_policy_on_map(ax, r, pairs[name], ivs.get(name) or {}, st["color"], st["ls"])
         if not single:
             extra = f" ({regimes[name]})" if regimes.get(name) else ("" if pairs[name] else " (no view interventions)")
-            handles.append(Line2D([], [], color=_color(i), marker="o", ls="", label=name + extra))
+            handles.append(Line2D([], [], color=st["color"], marker="o", ls=st["ls"], label=name + extra))
     kinds = {lab.split(" ")[0] for ps in pairs.values() for lab, _, _ in ps}
     handles += [Line2D([], [], color="0.4", marker=m, ls="", label=k) for k, m in _KIND_MARKERS.items() if k in kinds]
     handles.append(Line2D([], [], color="0.4", marker="*", ls="", markersize=10, label="clean (reference)"))
@@ -235,7 +248,10 @@ def plot_reliance_map(
     ax.set_xlabel("success (%), third-person view corrupted")
     ax.set_ylabel("success (%), wrist view corrupted")
     ax.grid(alpha=0.3)
-    fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 4), fontsize=7)
+    if single:
+        fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 4), fontsize=7)
+    else:
+        fig.legend(handles=handles, loc="outside right upper", ncols=1 + len(series) // 22, fontsize=7)
     if single:
         _draw_intervention_bars(axes[0, 1], series[""], pairs[""], ivs.get("") or {})
     heading = [title] if title else []
@@ -254,11 +270,16 @@ def _errs(value: float, iv: Interval | None) -> list[list[float]] | None:
 
 
 def _draw_policy_on_map(
-    ax: Any, rates: Mapping[str, float], pairs: list[tuple[str, str, str]], ivs: Mapping[str, Any], color: Any
+    ax: Any,
+    rates: Mapping[str, float],
+    pairs: list[tuple[str, str, str]],
+    ivs: Mapping[str, Any],
+    color: Any,
+    ls: str = "-",
 ) -> None:
     blur = [(float(rates[t]), float(rates[w])) for lab, t, w in pairs if lab.startswith("blur")]
     if len(blur) > 1:
-        ax.plot([100 * x for x, _ in blur], [100 * y for _, y in blur], "-", color=color, lw=1.0, alpha=0.6)
+        ax.plot([100 * x for x, _ in blur], [100 * y for _, y in blur], ls=ls, color=color, lw=1.0, alpha=0.6)
     for lab, t, w in pairs:
         x, y = float(rates[t]), float(rates[w])
         xe, ye = _errs(x, _interval(ivs.get(t))), _errs(y, _interval(ivs.get(w)))
@@ -335,7 +356,8 @@ def _curve(hist: Sequence[Mapping[str, Any]], key: str) -> list[tuple[int, float
 
 def _draw_curve(ax: Any, pts: list[tuple[int, float, Interval | None]], scale: float, **style: Any) -> None:
     steps = [p[0] for p in pts]
-    (line,) = ax.plot(steps, [scale * p[1] for p in pts], marker="o", ms=3, **style)
+    style.setdefault("marker", "o")
+    (line,) = ax.plot(steps, [scale * p[1] for p in pts], ms=3, **style)
     band = [(s, iv) for s, _, iv in pts if iv is not None]
     if band:
         ax.fill_between(
@@ -447,7 +469,7 @@ def plot_curves(
                     style = "-" if k == "clean" else ("--" if _kind(k) in _KIND_MARKERS else "-.")
                     _draw_curve(ax, pts, pct, ls=style, label=k)
                 else:
-                    _draw_curve(ax, pts, pct, color=_color(names.index(n)), label=n)
+                    _draw_curve(ax, pts, pct, label=n, **_series(names.index(n)))
         _style_panel(ax, panel, panel == "success" or _is_success(panel))
         ax.set_title("closed-loop success" if panel == "success" else panel, fontsize=9)
         if single and panel == "success":
@@ -455,7 +477,7 @@ def plot_curves(
     if not single:
         from matplotlib.lines import Line2D
 
-        handles = [Line2D([], [], color=_color(i), marker="o", label=n) for i, n in enumerate(names)]
+        handles = [Line2D([], [], label=n, **_series(i)) for i, n in enumerate(names)]
         fig.legend(handles=handles, loc="outside lower center", ncols=min(len(names), 6), fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
@@ -521,7 +543,18 @@ def plot_probe_scatter(
                 yerr = [[max(b - float(a), 0.0) for a, b in zip(lo, ys, strict=True)]]
                 yerr.append([max(float(a) - b, 0.0) for a, b in zip(hi, ys, strict=True)])
                 ax.errorbar(xs, ys, yerr=yerr, fmt="none", ecolor=_color(i), alpha=0.4, lw=0.8)
-            ax.scatter(xs, ys, color=_color(i), edgecolor="black", linewidth=0.4, s=30, label=run or None, zorder=3)
+            st = _series(i)
+            ax.scatter(
+                xs,
+                ys,
+                color=st["color"],
+                marker=st["marker"],
+                edgecolor="black",
+                linewidth=0.4,
+                s=30,
+                label=run or None,
+                zorder=3,
+            )
             for p, xv, yv in zip(mine, xs, ys, strict=True):
                 ax.annotate(str(p.get("step", "")), (xv, yv), textcoords="offset points", xytext=(3, 3), fontsize=6)
         c = (correlations or {}).get(m)
@@ -536,8 +569,12 @@ def plot_probe_scatter(
         ax.axhline(0.0, color="0.7", lw=0.8, ls="--")
         ax.grid(alpha=0.3)
         ax.tick_params(labelsize=7)
-    if any(runs):
-        axes[0, -1].legend(fontsize=7, loc="best")
+    if any(runs):  # one legend for all panels, outside them: with a dozen runs it would hide points
+        seen: dict[str, Any] = {}
+        for ax in axes[0]:
+            for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+                seen.setdefault(lab, h)
+        fig.legend(list(seen.values()), list(seen), loc="outside lower center", ncols=min(len(seen), 7), fontsize=7)
     if title:
         fig.suptitle(title, fontsize=10)
     return _save(fig, path)
@@ -590,12 +627,14 @@ def plot_success_profile(
     n = len(rates)
     width = 0.8 / n
     x = np.arange(len(cols))
-    fig, axes = _figure(max(6.0, 0.75 * len(cols) * max(n, 2) / 2 + 2.0), 3.8)
+    # ~0.14 in per bar, capped: 9 columns x 16 runs is 22 in wide, readable at full size and in one image
+    fig, axes = _figure(min(24.0, max(6.0, 0.14 * len(cols) * max(n, 2) + 2.0)), 3.8 + 0.15 * (n // 8))
     ax = axes[0, 0]
     for i, (name, row) in enumerate(rates.items()):
         xs = x + (i - (n - 1) / 2) * width
         vals = [float(row[c]) if _finite(row.get(c)) else math.nan for c in cols]
-        ax.bar(xs, [100 * v for v in vals], width, color=_color(i), alpha=0.85, label=str(name))
+        hatch = (None, "//", "..", "xx")[(i // 10) % 4]  # colour repeats past ten runs (see _series)
+        ax.bar(xs, [100 * v for v in vals], width, color=_color(i), alpha=0.85, hatch=hatch, label=str(name))
         errs = [
             _errs(v, _interval(ivs.get(name, {}).get(c))) if _finite(v) else None
             for v, c in zip(vals, cols, strict=True)
@@ -608,7 +647,10 @@ def plot_success_profile(
     ax.set_ylim(0, 105)
     ax.set_ylabel("success (%)")
     ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=7, loc="upper right", ncols=min(n, 4))
+    if n <= 4:
+        ax.legend(fontsize=7, loc="upper right", ncols=n)
+    else:  # outside, so that it never hides a bar
+        fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncols=min(n, 8), fontsize=7)
     if title:
         ax.set_title(title, fontsize=10)
     return _save(fig, path)
