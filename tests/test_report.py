@@ -755,6 +755,6 @@ def test_plots_with_many_runs_keep_runs_apart(tmp_path: Path) -> None:
         for i, r in enumerate(runs)
         for k in (1, 2)
     ]
-    # one legend for all panels, below them: two panels, each with every run, must not raise or duplicate
+    # one legend for all panels, below them, built from two panels that each hold every run
     png = plot_probe_scatter(pts, tmp_path / "s.png", metrics=["val/probe/grad_share_third", "val/probe/d_mean"])
     assert png.read_bytes()[:8] == PNG_MAGIC

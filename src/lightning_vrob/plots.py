@@ -72,12 +72,17 @@ def _color(i: int) -> Any:
 # told apart by marker and line style too. Every plot that draws one series per run takes its style from here.
 _SERIES_MARKERS = ("o", "s", "D", "^")
 _SERIES_LINES = ("-", "--", ":", "-.")
+_SERIES_HATCHES = (None, "//", "..", "xx")  # bars have no marker or line style
+
+
+def _cycle(i: int) -> int:
+    """How many times the i-th run's colour has come round before (0 for the first ten runs)."""
+    return (i // 10) % len(_SERIES_MARKERS)
 
 
 def _series(i: int) -> dict[str, Any]:
     """Colour, marker and line style of the i-th run's series (unique for i < 40)."""
-    cycle = (i // 10) % len(_SERIES_MARKERS)
-    return {"color": _color(i), "marker": _SERIES_MARKERS[cycle], "ls": _SERIES_LINES[cycle]}
+    return {"color": _color(i), "marker": _SERIES_MARKERS[_cycle(i)], "ls": _SERIES_LINES[_cycle(i)]}
 
 
 def _finite(x: Any) -> bool:
@@ -217,7 +222,8 @@ def plot_reliance_map(
     if single:
         fig, axes = _figure(10.0, 4.8, 1, 2, width_ratios=[1, 1.15])
     else:  # the legend (one row per policy) goes right of the square map, wide enough for the regime labels
-        fig, axes = _figure(5.6 + 2.6 * (1 + len(series) // 22), 5.6)
+        legend_cols = 1 + len(series) // 22
+        fig, axes = _figure(5.6 + 2.6 * legend_cols, 5.6)
     ax = axes[0, 0]
     clean0 = series.get("", {}).get("clean") if single else None
     if threshold is not None:
@@ -250,10 +256,9 @@ def plot_reliance_map(
     ax.grid(alpha=0.3)
     if single:
         fig.legend(handles=handles, loc="outside lower center", ncols=min(len(handles), 4), fontsize=7)
-    else:
-        fig.legend(handles=handles, loc="outside right upper", ncols=1 + len(series) // 22, fontsize=7)
-    if single:
         _draw_intervention_bars(axes[0, 1], series[""], pairs[""], ivs.get("") or {})
+    else:
+        fig.legend(handles=handles, loc="outside right upper", ncols=legend_cols, fontsize=7)
     heading = [title] if title else []
     if single and regimes.get(""):
         heading.append(f"regime: {regimes['']}")
@@ -539,11 +544,11 @@ def plot_probe_scatter(
                 continue
             xs, ys = [float(p[m]) for p in mine], [float(p[y]) for p in mine]
             lo, hi = [p.get(f"{y}_lo") for p in mine], [p.get(f"{y}_hi") for p in mine]
+            st = _series(i)
             if all(_finite(v) for v in lo + hi):
                 yerr = [[max(b - float(a), 0.0) for a, b in zip(lo, ys, strict=True)]]
                 yerr.append([max(float(a) - b, 0.0) for a, b in zip(hi, ys, strict=True)])
-                ax.errorbar(xs, ys, yerr=yerr, fmt="none", ecolor=_color(i), alpha=0.4, lw=0.8)
-            st = _series(i)
+                ax.errorbar(xs, ys, yerr=yerr, fmt="none", ecolor=st["color"], alpha=0.4, lw=0.8)
             ax.scatter(
                 xs,
                 ys,
@@ -633,7 +638,7 @@ def plot_success_profile(
     for i, (name, row) in enumerate(rates.items()):
         xs = x + (i - (n - 1) / 2) * width
         vals = [float(row[c]) if _finite(row.get(c)) else math.nan for c in cols]
-        hatch = (None, "//", "..", "xx")[(i // 10) % 4]  # colour repeats past ten runs (see _series)
+        hatch = _SERIES_HATCHES[_cycle(i)]  # colour repeats past ten runs (see _series)
         ax.bar(xs, [100 * v for v in vals], width, color=_color(i), alpha=0.85, hatch=hatch, label=str(name))
         errs = [
             _errs(v, _interval(ivs.get(name, {}).get(c))) if _finite(v) else None
