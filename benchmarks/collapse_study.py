@@ -29,17 +29,25 @@ SFT->X runs start from the matching seed's SFT checkpoint at step K (weights; a 
 N-K steps) and are reported in global steps (K + their own); their first checkpoint *is* the SFT checkpoint, so its
 episodes are copied from the SFT run, not rolled out again.
 
-Resumable across sessions and machines: results go to ``benchmarks/results/collapse_study`` (committed as they
-come; git ignores the checkpoints). A finished training run is skipped (an interrupted one resumes from
-``last.ckpt``); every evaluation appends one JSON line per episode to ``<out>/<run>/eval/step=<S>/<part>.jsonl`` and
-skips the episodes already there; the sweep's choice is frozen in ``<out>/severity.json`` once the sweep is
-complete. The checkpoints that still have work are kept weights-only in ``<out>/stash`` (committed, 1.9 MB each) and
-restored from there on a fresh clone; one that is lost anyway is rebuilt: its run is trained again and must
-reproduce its recorded training log value for value before its episodes continue (:func:`rebuild`). A job with
-nothing left (a copied checkpoint, the frozen sweep) is skipped; after every job that ran, and once at the end, the
-report (:func:`lightning_vrob.report.write_report`: Tables 1/3/7, McNemar against SFT, reliance maps,
-curves, probe-vs-rollout Spearman) is rebuilt in ``<out>/report`` and ``<out>/summary.json`` is rewritten
-atomically, with the remaining-time estimate.
+Resumable across sessions and machines from the committed records alone; checkpoints are never committed. Results
+go to ``benchmarks/results/collapse_study``: the records (each run's training log ``<run>/csv/metrics.csv`` and
+``summary.json``, one JSON line per episode in ``<out>/<run>/eval/step=<S>/<part>.jsonl``, the sweep's choice
+``<out>/severity.json``, the demos' fingerprint ``<out>/data.json``) are committed; the checkpoints
+(``<run>/checkpoints/*.ckpt``) and the stash (``<out>/stash/``) are git-ignored. A finished training run is skipped
+(an interrupted one resumes from ``last.ckpt``); every evaluation skips the episodes already in its records; the
+sweep's choice is frozen in ``severity.json`` once the sweep is complete. After every job, each finished run's
+checkpoint that still has work (episodes to roll out, or an SFT->X run to start from it) is copied weights-only
+(lzma-compressed, ~1.9 MB) to the local ``<out>/stash/<run>/step=<S>.pt.xz`` and restored from there when the
+checkpoint itself is gone; a stash file is deleted once nothing needs it. A needed checkpoint that is in neither
+place (a fresh clone, another machine, a job added later) is recomputed by retraining: the run is trained again
+with its configuration and seed on demos with the recorded fingerprint, and must reproduce its recorded training
+log value for value before its episodes continue (:func:`rebuild`); otherwise the study stops and says so. A
+finished run's checkpoint wanted outside the study is recomputed the same way (each run's full configuration is in
+its committed ``<run>/config.json``), or taken from the ignored checkpoint / stash folders of the machine that
+trained it. A job with nothing left (a copied checkpoint, the frozen sweep) is skipped; after every job that ran,
+and once at the end, the report (:func:`lightning_vrob.report.write_report`: Tables 1/3/7, McNemar against SFT,
+reliance maps, curves, probe-vs-rollout Spearman) is rebuilt in ``<out>/report`` and ``<out>/summary.json`` is
+rewritten atomically, with the remaining-time estimate.
 
     OMP_NUM_THREADS=1 HF_HUB_OFFLINE=1 MUJOCO_GL=egl .venv/bin/python benchmarks/collapse_study.py [--quick]
     .venv/bin/python benchmarks/collapse_study.py --plan      # the jobs, what is done and the projected time
@@ -74,6 +82,32 @@ from lightning_vrob.conditions import SHIFT_AXES  # noqa: E402
 from lightning_vrob.metrics import POOLED, success_stats  # noqa: E402
 
 PRESET = REPO / "recipes" / "configs" / "cpu_policy.yaml"
+
+
+def study_preset(out: Path) -> dict[str, Any]:
+    """The preset as this study runs it: ``cpu_policy.yaml``, at the mesh detail the study started with.
+
+    The render detail is part of a study's protocol (every run it compares trains and evaluates at one detail), so
+    a study keeps the detail its records were made at when the preset's changes: a study recorded before the preset
+    had ``data.mesh_detail`` (v2) ran at full detail and stays there; a new study takes the preset's.
+    """
+    cfg = yaml.safe_load(PRESET.read_text())
+    path = out / "summary.json"
+    recorded = json.loads(path.read_text()).get("protocol", {}).get("preset_config") if path.is_file() else None
+    if recorded is not None:
+        data = cfg.setdefault("data", {})
+        if "mesh_detail" in recorded.get("data", {}):
+            data["mesh_detail"] = recorded["data"]["mesh_detail"]
+        else:
+            data.pop("mesh_detail", None)  # recorded before the option existed: full detail (its default)
+    return cfg
+
+
+def study_mesh_detail(out: Path) -> int | str:
+    """The render detail of the study's demos and rollouts."""
+    return study_preset(out).get("data", {}).get("mesh_detail", "full")
+
+
 SUITE = "libero_spatial"
 CHECKPOINT_CONDITIONS = ("clean", "blackout_third", "blackout_wrist")
 FINAL_VIEW_CONDITIONS = ("gray_third", "gray_wrist", *(f"blur_{v}_{s}" for s in (6, 8) for v in ("third", "wrist")))
@@ -195,7 +229,7 @@ class Protocol:
         d = dataclasses.asdict(self)
         d["out"] = str(self.out)
         d["preset"] = str(PRESET.relative_to(REPO))
-        d["preset_config"] = yaml.safe_load(PRESET.read_text())  # results are tied to this exact configuration
+        d["preset_config"] = study_preset(self.out)  # results are tied to this exact configuration
         d["suite"] = SUITE
         d["episodes_per_condition"] = len(self.tasks) * len(self.init_states)
         d["checkpoint_conditions"] = list(CHECKPOINT_CONDITIONS)
@@ -209,7 +243,7 @@ def recipe_configs(run_: Run, p: Protocol, output_dir: Path | None = None) -> di
     ``output_dir``: where the run folder goes (default ``p.out``; a rebuild trains in a scratch folder)."""
     from lightning_vrob.recipe import RecipeConfig
 
-    cfg = yaml.safe_load(PRESET.read_text())
+    cfg = study_preset(p.out)
     g = {k: dict(cfg.get(k, {})) for k in ("data", "model", "train", "probe", "rollout")}
     g["train"].update(
         max_steps=p.steps, val_every_n_steps=p.ckpt_every, checkpoint_every_n_steps=p.ckpt_every, seed=run_.seed,
@@ -293,7 +327,7 @@ def check_data(p: Protocol) -> dict[str, str]:
     """Fingerprint the demos; record it on the study's first training, refuse a training on other demos."""
     if p.out in _DATA_CHECKED:
         return _DATA_CHECKED[p.out]
-    episodes = yaml.safe_load(PRESET.read_text())["data"].get("episodes_per_task")
+    episodes = study_preset(p.out)["data"].get("episodes_per_task")
     got = fingerprint(demo_paths(p), episodes)
     path = p.out / "data.json"
     if path.is_file():
@@ -702,6 +736,7 @@ def rollout(p: Protocol, run_: Run, step: int, specs: list[Any], path: Path, clo
         image_size=128,
         max_steps=p.max_steps,
         retry_errors=True,
+        mesh_detail=study_mesh_detail(p.out),
     )
     dt = time.perf_counter() - t0
     clock.eval_s += dt
@@ -928,7 +963,7 @@ def check_same_preset(p: Protocol) -> None:
     if not path.is_file():
         return
     recorded = json.loads(path.read_text()).get("protocol", {}).get("preset_config")
-    current = yaml.safe_load(PRESET.read_text())
+    current = study_preset(p.out)
     if recorded is not None and recorded != current:
         changed = sorted(
             f"{g}.{k}" for g in set(recorded) | set(current)

@@ -8,7 +8,14 @@ Every option is documented in ``--help``; defaults are the paper's (Tables 6-7).
     python recipes/qwen_oft.py --config recipes/configs/direct_at.yaml      # Direct AT 30k
     python recipes/qwen_oft.py --config recipes/configs/cpu_demo.yaml       # CPU testbed (small CNN), ~50 min on 2 cores
 
-Resume any run with ``--train.ckpt_path last``; multi-GPU with ``--train.devices 4 --train.strategy ddp``.
+Runs go to ``runs/<run_name>``, where ``{recipe}`` in a preset's run name is ``qwen_oft`` (``sft.yaml``:
+``runs/qwen_oft_sft``; the continuations start from ``runs/qwen_oft_sft_init``), apart from the other recipe's
+(``cpu_policy.yaml``, the collapse study's preset, keeps its one ``runs/cpu_policy``: give ``--train.run_name``).
+Resume any run with ``--train.ckpt_path last``; a fresh run in a folder that already holds checkpoints is refused
+unless ``--train.overwrite true`` (deletes the folder first). Multi-GPU with
+``--train.devices 4 --train.strategy ddp``. ``--dry_run true`` also says where the backbone comes from (built in, a
+local path, the local Hugging Face cache, or a download); a hub id that is not cached fails at once when
+``HF_HUB_OFFLINE=1`` or the hub is unreachable.
 """
 
 from __future__ import annotations
@@ -35,7 +42,7 @@ from lightning_vrob.recipe import (  # noqa: E402
 def main(
     data: DataConfig = DataConfig(),  # noqa: B008
     model: ModelConfig = ModelConfig(head="oft"),  # noqa: B008
-    train: TrainConfig = TrainConfig(run_name="qwen_oft"),  # noqa: B008
+    train: TrainConfig = TrainConfig(),  # noqa: B008
     at: FastATConfig = FastATConfig(),  # noqa: B008
     swap: ViewSwapConfig = ViewSwapConfig(),  # noqa: B008
     probe: ProbeConfig = ProbeConfig(),  # noqa: B008

@@ -64,9 +64,12 @@ def test_cli_options_are_generate_demos_arguments(monkeypatch, capsys):
                 "init_states": [0, 1, 2, 3],
                 "exclude_init_states": [1],
                 "action_noise": 0.0,
+                "mesh_detail": "full",
             },
         )
     ]
+    generate.main(["--out", "d", "--mesh-detail", "1000"])
+    assert calls[-1][1]["mesh_detail"] == 1000
     generate.main(["--out", "d"])
     assert (calls[-1][1]["init_states"], calls[-1][1]["exclude_init_states"], calls[-1][1]["show_progress"]) == (
         None,

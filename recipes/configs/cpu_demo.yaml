@@ -32,7 +32,7 @@ train:
   precision: 32-true
   accelerator: cpu
   devices: 1
-  run_name: cpu_demo
+  run_name: "{recipe}_cpu_demo"
   val_every_n_steps: 1500
   checkpoint_every_n_steps: 1500
   limit_val_batches: 4

@@ -35,6 +35,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -125,15 +126,39 @@ def resolve_target_views(target_views: str | Sequence[str], available: Sequence[
     return tuple(names)
 
 
+def _real_scalar(x: object) -> object:
+    """A 0-d real-valued tensor as its Python number (anything else unchanged), so one check covers both."""
+    if isinstance(x, Tensor) and x.ndim == 0 and not x.is_complex() and x.dtype != torch.bool:
+        return x.item()
+    return x
+
+
+def _describe(x: object) -> str:
+    if isinstance(x, Tensor):
+        return f"a Tensor of shape {tuple(x.shape)} and dtype {x.dtype}"
+    return f"{type(x).__name__} {x!r}"
+
+
 def resolve_eps(eps: float | Mapping[str, float], target_views: Sequence[str]) -> dict[str, float]:
-    """Per-view budgets: a float is shared by all ``target_views``; a mapping must cover each of them.
+    """Per-view budgets: a number is shared by all ``target_views``; a mapping must cover each of them.
+
+    A budget is a real number: an ``int``, a ``float``, a numpy scalar (``np.float32(2 / 255)``) or a 0-d tensor
+    (``torch.tensor(2 / 255)``); the result holds Python floats.
 
     Raises:
-        ValueError: a negative or non-finite budget, or a target view missing from the mapping.
+        ValueError: a budget that is not a real number (the message says its type), is negative or not finite, or a
+            target view missing from the mapping.
 
     Example:
         >>> resolve_eps(0.01, ("third", "wrist"))
         {'third': 0.01, 'wrist': 0.01}
+        >>> import numpy as np
+        >>> resolve_eps({"third": np.float32(0.5), "wrist": torch.tensor(0.25)}, ("third", "wrist"))
+        {'third': 0.5, 'wrist': 0.25}
+        >>> resolve_eps("0.01", ("third",))
+        Traceback (most recent call last):
+        ...
+        ValueError: eps: expected a real number (int, float, numpy scalar or 0-d tensor) for view 'third', got str '0.01'
     """
     if isinstance(eps, Mapping):
         missing = [v for v in target_views if v not in eps]
@@ -142,10 +167,19 @@ def resolve_eps(eps: float | Mapping[str, float], target_views: Sequence[str]) -
         out = {v: eps[v] for v in target_views}
     else:
         out = {v: eps for v in target_views}
-    for v, e in out.items():
-        if not is_real(e, 0):
-            raise ValueError(f"eps: expected a finite number >= 0 for view {v!r}, got {e!r}")
-    return {v: float(e) for v, e in out.items()}
+    resolved: dict[str, float] = {}
+    for v, given in out.items():
+        e = _real_scalar(given)
+        if isinstance(e, bool) or not isinstance(e, (int, float, np.integer, np.floating)):
+            raise ValueError(
+                f"eps: expected a real number (int, float, numpy scalar or 0-d tensor) for view {v!r}, got "
+                + _describe(given)
+            )
+        if not is_real(e, 0, numpy=True):
+            shown = e if type(e) in (int, float) else float(e)
+            raise ValueError(f"eps: expected a finite number >= 0 for view {v!r}, got {shown!r}")
+        resolved[v] = float(e)
+    return resolved
 
 
 def _check_norm(norm: str) -> None:

@@ -14,6 +14,7 @@ was received.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any, NotRequired, TypedDict
 
@@ -41,11 +42,54 @@ def _shape(t: Any) -> str:
     return str(tuple(t.shape)) if isinstance(t, Tensor) else type(t).__name__
 
 
+def validate_view(x: Any, *, key: str = "view", batch_size: int | None = None) -> int:
+    """Validate one camera view and return its batch size: a float tensor (B, 3, H, W), finite, in [0, 1].
+
+    The value check is one ``torch.aminmax`` pass and one device sync (NaN propagates into the minimum and the
+    maximum, so the same two numbers tell NaN/inf and the range): cheap enough to run on every step of a callback
+    that edits the views (:class:`~lightning_vrob.callbacks.FastATCallback`, ``ViewSwapCallback``).
+
+    Args:
+        x: the view.
+        key: name used in error messages (e.g. ``views['third']``).
+        batch_size: expected B, or None for any.
+
+    Raises:
+        BatchContractError: not a tensor, the wrong rank/channels/dtype/batch size, NaN/inf or values outside [0, 1].
+
+    Example:
+        >>> validate_view(torch.rand(2, 3, 8, 8), key="views['third']")
+        2
+        >>> validate_view(torch.rand(2, 3, 8, 8) * 255, key="views['third']")
+        Traceback (most recent call last):
+        ...
+        lightning_vrob.batch.BatchContractError: views['third']: expected values in [0,1], got range [...]
+    """
+    if not isinstance(x, Tensor):
+        raise BatchContractError(f"{key}: expected a Tensor (B,3,H,W), got {type(x).__name__}")
+    if x.ndim != 4 or x.shape[1] != 3:
+        raise BatchContractError(f"{key}: expected shape (B,3,H,W), got {_shape(x)}")
+    if not x.is_floating_point():
+        raise BatchContractError(
+            f"{key}: expected a float tensor in [0,1], got dtype {x.dtype} (convert uint8 with x.float() / 255)"
+        )
+    if batch_size is not None and x.shape[0] != batch_size:
+        raise BatchContractError(f"{key}: expected batch size {batch_size}, got {x.shape[0]} (shape {_shape(x)})")
+    if x.numel():
+        lo, hi = torch.stack(torch.aminmax(x.detach())).float().tolist()
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise BatchContractError(f"{key}: contains NaN or inf")
+        if lo < 0.0 or hi > 1.0:
+            raise BatchContractError(f"{key}: expected values in [0,1], got range [{lo:.4g}, {hi:.4g}]")
+    return int(x.shape[0])
+
+
 def validate_views(views: Any, *, key: str = "views", batch_size: int | None = None) -> int:
     """Validate a views dict and return its batch size.
 
     Args:
-        views: mapping with exactly the keys in :data:`VIEW_NAMES`, each a float tensor (B, 3, H, W) in [0, 1].
+        views: mapping with exactly the keys in :data:`VIEW_NAMES`, each a float tensor (B, 3, H, W) in [0, 1]
+            (:func:`validate_view`).
         key: name used in error messages.
         batch_size: expected B, or None to infer it from the first view.
 
@@ -66,26 +110,7 @@ def validate_views(views: Any, *, key: str = "views", batch_size: int | None = N
     if extra:
         raise BatchContractError(f"{key}: unexpected view(s) {extra}; expected keys {list(VIEW_NAMES)}")
     for name in VIEW_NAMES:
-        x = views[name]
-        k = f"{key}[{name!r}]"
-        if not isinstance(x, Tensor):
-            raise BatchContractError(f"{k}: expected a Tensor (B,3,H,W), got {type(x).__name__}")
-        if x.ndim != 4 or x.shape[1] != 3:
-            raise BatchContractError(f"{k}: expected shape (B,3,H,W), got {_shape(x)}")
-        if not x.is_floating_point():
-            raise BatchContractError(
-                f"{k}: expected a float tensor in [0,1], got dtype {x.dtype} (convert uint8 with x.float() / 255)"
-            )
-        if batch_size is None:
-            batch_size = int(x.shape[0])
-        elif x.shape[0] != batch_size:
-            raise BatchContractError(f"{k}: expected batch size {batch_size}, got {x.shape[0]} (shape {_shape(x)})")
-        if x.numel():
-            if not torch.isfinite(x).all():
-                raise BatchContractError(f"{k}: contains NaN or inf")
-            lo, hi = float(x.min()), float(x.max())
-            if lo < 0.0 or hi > 1.0:
-                raise BatchContractError(f"{k}: expected values in [0,1], got range [{lo:.4g}, {hi:.4g}]")
+        batch_size = validate_view(views[name], key=f"{key}[{name!r}]", batch_size=batch_size)
     assert batch_size is not None
     return batch_size
 

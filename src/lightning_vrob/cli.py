@@ -9,7 +9,8 @@ Lightning's own command line, with the library's defaults filled in:
 - ``trainer``: every ``Trainer`` flag, ``trainer.callbacks`` as a list of ``class_path`` entries
   (``lightning_vrob.callbacks.FastATCallback``, ``ViewSwapCallback``, ``ViewRelianceProbe``,
   ``ClosedLoopEvalCallback``, ``CollapseAlarm`` or any Lightning callback);
-- subcommands ``fit`` and ``validate``, each with ``--ckpt_path`` (``fit --ckpt_path last.ckpt`` resumes);
+- subcommands ``fit`` and ``validate``, each with ``--ckpt_path`` (``fit --ckpt_path last.ckpt`` resumes), read with
+  ``torch.load(weights_only=True)`` unless ``--weights_only false`` is given;
 - ``seed_everything`` defaults to 0 (Lightning's default draws a random seed), and the resolved
   ``config.yaml`` written next to the logs may be overwritten, so a run resumed in its own folder starts.
 
@@ -52,6 +53,15 @@ class VrobCLI(LightningCLI):
     @override
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
         parser.set_defaults({"model": {"class_path": DEFAULT_MODEL}, "data": {"class_path": DEFAULT_DATA}})
+
+    @override
+    def before_instantiate_classes(self) -> None:
+        # --ckpt_path is read with torch.load(weights_only=True) unless --weights_only false is given: never
+        # unpickle code from a checkpoint (Lightning passes None, i.e. torch's own default, otherwise)
+        if self.subcommand is not None:
+            sub = self.config[self.subcommand]
+            if "weights_only" in sub and sub["weights_only"] is None:
+                sub["weights_only"] = True
 
 
 def cli_main(args: ArgsType = None, *, run: bool = True, **cli_kwargs: Any) -> VrobCLI:

@@ -17,17 +17,20 @@ with ``requires_grad=False``, e.g. a LoRA-adapted VLM's 0.8B base weights) and k
 and scheduler state) plus a SHA-256 fingerprint of the omitted tensors. The frozen base is rebuilt from the
 hyper-parameters (backbone name/path and config) when the checkpoint is loaded
 (``MultiViewVLAModule.load_from_checkpoint`` or ``Trainer.fit(ckpt_path=...)``), and a base whose fingerprint
-differs is refused with :class:`LeanCheckpointError`. ``lean_checkpoint=False`` keeps full checkpoints.
+differs is refused with :class:`LeanCheckpointError`. ``lean_checkpoint=False`` keeps full checkpoints. Checkpoints
+hold only tensors and plain values: ``load_from_checkpoint`` reads them with ``weights_only=True`` (the recipes and
+``vrob fit``/``validate`` pass it to ``Trainer.fit``/``validate`` too).
 """
 
 from __future__ import annotations
 
 import hashlib
 import math
-from typing import Any, Literal
+from typing import Any, Literal, Self
 
 import lightning as L
 import torch
+from lightning.pytorch.utilities.model_helpers import _restricted_classmethod
 from lightning.pytorch.utilities.types import OptimizerLRScheduler
 from torch import Tensor, nn
 from typing_extensions import override
@@ -275,6 +278,29 @@ class MultiViewVLAModule(L.LightningModule):
             self.action_stats = stats.to_dict() if hasattr(stats, "to_dict") else dict(stats)
 
     # ------------------------------------------------------------------ checkpoints
+    @_restricted_classmethod
+    def load_from_checkpoint(
+        cls,
+        checkpoint_path: Any,
+        map_location: Any = None,
+        hparams_file: Any = None,
+        strict: bool | None = None,
+        weights_only: bool | None = True,
+        **kwargs: Any,
+    ) -> Self:
+        """:meth:`lightning.pytorch.LightningModule.load_from_checkpoint`, with ``weights_only=True`` by default:
+        the checkpoint is read with ``torch.load(..., weights_only=True)``, which never runs pickled code (the
+        module's checkpoints hold only tensors and plain values). Give ``weights_only=False`` only for a trusted
+        checkpoint that needs it."""
+        return super().load_from_checkpoint(
+            checkpoint_path,
+            map_location=map_location,
+            hparams_file=hparams_file,
+            strict=strict,
+            weights_only=weights_only,
+            **kwargs,
+        )
+
     def frozen_base_fingerprint(self, keys: list[str] | None = None) -> str:
         """SHA-256 of the frozen tensors (``keys``, default :func:`frozen_state_keys`), cached while unmodified."""
         own = self.state_dict()

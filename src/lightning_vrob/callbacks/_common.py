@@ -45,7 +45,8 @@ PROTOCOL: dict[str, str] = {
     "action_loss": "action_loss(batch) -> Tensor` (a scalar loss that is differentiable w.r.t. batch['views'])",
     "predict_action_chunk": "predict_action_chunk(views, instruction, proprio=None) -> Tensor` (B, T, A)",
 }
-"""The policy protocol's methods (DESIGN.md), with the signature and contract the error message names."""
+"""The policy protocol's methods (any LightningModule that has them works with the callbacks), with the signature
+and contract the error message names."""
 
 _SHARDED = ("FSDPStrategy", "DeepSpeedStrategy", "ModelParallelStrategy", "XLAFSDPStrategy")
 

@@ -28,7 +28,7 @@ from typing_extensions import override
 
 from lightning_vrob._checks import is_int, is_real
 from lightning_vrob.callbacks import _closed_loop_files as files
-from lightning_vrob.callbacks._schedule import mix_seed
+from lightning_vrob.callbacks._episode_plan import DEFAULT_CONDITIONS, build_episode_plan
 from lightning_vrob.conditions import LIBERO_SUITES, parse_condition
 from lightning_vrob.metrics import (
     DEFAULT_SUFFICIENT_RATIO,
@@ -39,87 +39,7 @@ from lightning_vrob.metrics import (
     summarize_evaluation,
 )
 
-DEFAULT_CONDITIONS: tuple[str, ...] = ("clean", "blackout_third", "blackout_wrist")
-"""Default plan conditions: enough for the collapse index and the regime."""
-
 Runner = Callable[..., Sequence[Any]]
-
-
-def build_episode_plan(
-    suites: Sequence[str] = LIBERO_SUITES,
-    task_ids: Sequence[int] | Mapping[str, Sequence[int]] = tuple(range(10)),
-    init_states: int | Sequence[int] = 1,
-    conditions: Sequence[str] = DEFAULT_CONDITIONS,
-    *,
-    seed: int = 0,
-    severity: int | None = None,
-) -> list[Any]:
-    """The episode plan: one ``EpisodeSpec`` per condition x suite x task x init state (in that nesting).
-
-    Every episode of a ``(suite, task, init state)`` gets the same seed under every condition, so the
-    conditions are paired; seeds differ across episodes and depend only on ``seed`` and the episode.
-
-    Args:
-        suites: suite names.
-        task_ids: task ids for every suite, or a mapping ``suite -> task ids``.
-        init_states: the first ``n`` init states (an int) or explicit init-state indices.
-        conditions: public condition names (validated).
-        seed: base seed.
-        severity: shift severity passed to every spec (None: the runner's default).
-
-    Raises:
-        ValueError: an empty or malformed argument (the message names it and its value).
-
-    Example:
-        >>> plan = build_episode_plan(["libero_object"], [0, 1], 2, ["clean", "blackout_wrist"])
-        >>> len(plan), plan[0].condition, plan[-1].condition, plan[0].seed == plan[4].seed
-        (8, 'clean', 'blackout_wrist', True)
-    """
-    if isinstance(suites, str) or not suites or not all(isinstance(s, str) and s for s in suites):
-        raise ValueError(f"suites: expected a non-empty sequence of suite names, got {suites!r}")
-    if isinstance(conditions, str) or not conditions:
-        raise ValueError(f"conditions: expected a non-empty sequence of condition names, got {conditions!r}")
-    for c in conditions:
-        parse_condition(c)
-    if len(set(conditions)) != len(conditions):
-        raise ValueError(f"conditions: duplicate names in {list(conditions)}")
-    tasks = dict(task_ids) if isinstance(task_ids, Mapping) else {s: task_ids for s in suites}
-    missing = [s for s in suites if s not in tasks]
-    if missing:
-        raise ValueError(f"task_ids: no task ids for suite(s) {missing}; got keys {sorted(tasks)}")
-    for s in suites:
-        ids = tasks[s]
-        if isinstance(ids, (str, bytes)) or not ids or not all(is_int(t, 0) for t in ids):
-            raise ValueError(f"task_ids: expected a non-empty sequence of ints >= 0 for suite {s!r}, got {ids!r}")
-    if is_int(init_states, 0):
-        if init_states < 1:
-            raise ValueError(f"init_states: expected an int >= 1 or a sequence of ints >= 0, got {init_states!r}")
-        inits = list(range(int(init_states)))
-    elif isinstance(init_states, Sequence) and init_states and all(is_int(i, 0) for i in init_states):
-        inits = [int(i) for i in init_states]
-    else:
-        raise ValueError(f"init_states: expected an int >= 1 or a sequence of ints >= 0, got {init_states!r}")
-    if severity is not None and not is_int(severity, 1):
-        raise ValueError(f"severity: expected None or an int >= 1, got {severity!r}")
-    from lightning_vrob.sim.rollout import EpisodeSpec  # numpy-only import; the simulator is imported by workers
-
-    plan = []
-    for cond in conditions:
-        for si, suite in enumerate(suites):
-            for task in tasks[suite]:
-                for init in inits:
-                    ep_seed = mix_seed(seed, si, int(task), init) % (2**31)
-                    plan.append(
-                        EpisodeSpec(
-                            suite=suite,
-                            task_id=int(task),
-                            init_state=init,
-                            condition=cond,
-                            seed=ep_seed,
-                            severity=severity,
-                        )
-                    )
-    return plan
 
 
 def _spec_field(spec: Any, name: str, default: Any = None) -> Any:
@@ -214,10 +134,16 @@ class ClosedLoopEvalCallback(Callback):
         train_overlap: at ``setup``, when the datamodule has ``train_init_states`` (``(suite, task_id,
             init_state)`` of the training demos), an evaluated episode starting from one of them raises
             (``"raise"``) or warns (``"warn"``).
+        mesh_detail: render detail of the evaluation's frames: ``"full"`` (default; meshes as authored, what
+            LIBERO's and LeRobot's datasets were rendered at) or a face budget per visual mesh (``SimEnv``), passed
+            to the runner. Part of the protocol: evaluate at the detail the training frames were rendered at.
+        render_detail_check: at ``setup``, when the datamodule has ``render_details`` (the details its training
+            frames were rendered at), a mismatch with ``mesh_detail`` raises (``"raise"``) or warns (``"warn"``).
 
     Raises:
         ValueError: an argument is out of range or malformed (the message names it and its value); at ``setup``,
-            an evaluated episode was a training episode (with ``train_overlap="raise"``).
+            an evaluated episode was a training episode (with ``train_overlap="raise"``), or the training frames
+            were rendered at another mesh detail (with ``render_detail_check="raise"``).
         AttributeError: at ``setup``, the LightningModule has no ``predict_action_chunk``.
         ModuleNotFoundError: at ``setup``, the default runner's simulator stack (the ``sim`` extra) is missing.
 
@@ -266,6 +192,8 @@ class ClosedLoopEvalCallback(Callback):
         plots: bool = True,
         carry_forward: bool = True,
         train_overlap: str = "raise",
+        mesh_detail: int | str | None = "full",
+        render_detail_check: str = "raise",
     ) -> None:
         super().__init__()
         if every_n_epochs is not None and every_n_steps is not None:
@@ -294,6 +222,16 @@ class ClosedLoopEvalCallback(Callback):
             raise ValueError(f"runner_kwargs: expected a mapping, got {type(runner_kwargs).__name__}")
         if train_overlap not in ("raise", "warn"):
             raise ValueError(f"train_overlap: expected 'raise' or 'warn', got {train_overlap!r}")
+        if render_detail_check not in ("raise", "warn"):
+            raise ValueError(f"render_detail_check: expected 'raise' or 'warn', got {render_detail_check!r}")
+        if runner_kwargs is not None and "mesh_detail" in runner_kwargs:
+            raise ValueError(
+                "runner_kwargs: 'mesh_detail' is an argument of ClosedLoopEvalCallback, not a runner kwarg"
+            )
+        from lightning_vrob.sim._lod import mesh_detail_tag, parse_mesh_detail
+
+        self._mesh_detail = parse_mesh_detail(mesh_detail)
+        self._detail_tag = mesh_detail_tag(mesh_detail)
         if specs is not None:
             specs = list(specs)
             if not specs:
@@ -307,7 +245,10 @@ class ClosedLoopEvalCallback(Callback):
         else:
             self._plan = build_episode_plan(suites, task_ids, init_states, conditions, seed=seed, severity=severity)
         self._keys = [_episode_key(s) for s in self._plan]
-        self._plan_hash = files.plan_hash(self._keys)
+        # the render detail defines the evaluation too: a folder of another detail's records is never resumed (the
+        # full detail adds nothing, so folders and checkpoints written before the option existed still match)
+        detail_key = [] if self._mesh_detail is None else [("mesh_detail", self._detail_tag)]
+        self._plan_hash = files.plan_hash(self._keys + detail_key)
         self._conditions = list(dict.fromkeys(_spec_field(s, "condition", "clean") for s in self._plan))
         self._suites = list(dict.fromkeys(_spec_field(s, "suite") for s in self._plan))
         self._every_n_epochs = every_n_epochs
@@ -323,6 +264,7 @@ class ClosedLoopEvalCallback(Callback):
         self._plots = bool(plots)
         self._carry_forward = bool(carry_forward)
         self._train_overlap = train_overlap
+        self._render_detail_check = render_detail_check
         self._last_logged: dict[str, float] = {}
         self._last_epoch = -1
         self._last_bucket = 0
@@ -364,6 +306,13 @@ class ClosedLoopEvalCallback(Callback):
                 f"{type(pl_module).__name__} has no predict_action_chunk(views, instruction, proprio=None): "
                 "ClosedLoopEvalCallback needs the policy protocol"
             )
+        if self._mesh_detail is not None:
+            names, var_kw = _accepts(self._resolve_runner())
+            if not var_kw and "mesh_detail" not in names:
+                raise ValueError(
+                    f"mesh_detail: {self._detail_tag!r} needs a runner that accepts mesh_detail=...; "
+                    f"{getattr(self._runner, '__name__', type(self._runner).__name__)} does not"
+                )
         if self._runner is None:  # fail now, not as a crashed evaluation after the first training epoch
             from lightning_vrob.sim.rollout import check_sim_stack
 
@@ -376,6 +325,11 @@ class ClosedLoopEvalCallback(Callback):
             check_train_overlap(
                 self._plan, train, self._train_overlap, what="ClosedLoopEvalCallback", flag="train_overlap"
             )
+        details = getattr(datamodule, "render_details", None) if datamodule is not None else None
+        if details is not None:
+            from lightning_vrob.sim.rollout import check_render_detail
+
+            check_render_detail(details, self._detail_tag, self._render_detail_check, flag="render_detail_check")
 
     def _due(self, trainer: L.Trainer) -> bool:
         if trainer.sanity_checking:
@@ -484,6 +438,8 @@ class ClosedLoopEvalCallback(Callback):
             "video_episodes": self._video_episodes if rank_zero else 0,
             "on_result": on_result,
         }
+        if self._mesh_detail is not None:  # only a reduced detail needs the runner to know it
+            kwargs["mesh_detail"] = self._mesh_detail
         kwargs.update(self._runner_kwargs)
         kwargs = {k: v for k, v in kwargs.items() if var_kw or k in names}
         results: list[Any]
@@ -550,6 +506,7 @@ class ClosedLoopEvalCallback(Callback):
         all_records = files.gather_records(records, world)  # every rank: the paired interval needs all episodes
 
         summary = self._summarise(cells, all_records, step, epoch)
+        summary["mesh_detail"] = self._detail_tag
         self._log(pl_module, summary, sync=world > 1)
         summary["seconds"] = time.perf_counter() - t0
         self.history.append(

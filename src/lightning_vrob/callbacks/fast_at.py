@@ -50,7 +50,7 @@ from typing_extensions import override
 
 from lightning_vrob._checks import is_real
 from lightning_vrob.attacks import NORMS, get_attack, perturbation_norms, pgd, resolve_eps
-from lightning_vrob.batch import replace_views
+from lightning_vrob.batch import replace_views, validate_view
 from lightning_vrob.callbacks._common import (
     ScheduledCallback,
     check_protocol,
@@ -101,11 +101,12 @@ class FastATCallback(ScheduledCallback):
     loggers at its own steps.
 
     Args:
-        eps: perturbation budget in pixel units (default ``1/255``); a float for every attacked view or a per-view
-            dict (e.g. ``{"third": 2/255, "wrist": 1/255}``). Under ``l_inf`` it bounds each pixel, in ``[0, 1]``;
-            under ``l2`` it bounds the norm of a view's whole perturbation, ``>= 0`` and at most the l2 diameter
-            ``sqrt(3 * H * W)`` of the ``[0, 1]`` image cube (388 at 224 px; checked at the first batch of each
-            view size, since no valid image can be moved further), e.g. the paper's l2 ablation ``eps = 2``.
+        eps: perturbation budget in pixel units (default ``1/255``); a real number (``float``, ``int``, numpy scalar
+            or 0-d tensor) for every attacked view or a per-view dict (e.g. ``{"third": 2/255, "wrist": 1/255}``).
+            Under ``l_inf`` it bounds each pixel, in ``[0, 1]``; under ``l2`` it bounds the norm of a view's whole
+            perturbation, ``>= 0`` and at most the l2 diameter ``sqrt(3 * H * W)`` of the ``[0, 1]`` image cube (388
+            at 224 px; checked at the first batch of each view size, since no valid image can be moved further),
+            e.g. the paper's l2 ablation ``eps = 2``.
         alpha: step size at the full budget (``None``: ``eps`` for one step, ``2.5 * eps / steps`` for PGD);
             ramped together with ``eps``.
         steps: 1 = Fast-AT (FGSM-RS); ``k > 1`` = PGD-k with the same projection.
@@ -140,7 +141,10 @@ class FastATCallback(ScheduledCallback):
         ValueError: an argument is invalid (the message names the argument and the value); at the first batch of
             a view size, an ``l2`` budget larger than that view's l2 diameter.
         MisconfigurationException: in ``setup``, if the module has no ``action_loss`` or the strategy shards
-            the model; during training, if a batch does not follow the batch contract.
+            the model; during training, if a batch is not a dict with ``batch["views"]``.
+        BatchContractError: on a step it attacks, an attacked view that is not a float tensor (B, 3, H, W) of
+            finite values in ``[0, 1]`` (:func:`~lightning_vrob.batch.validate_view`: e.g. uint8 or 0-255 frames,
+            which the attack would otherwise clamp into ``[0, 1]``).
 
     About the guard: catastrophic overfitting (Wong et al. 2020) is the state where the single FGSM step stops
     increasing the loss while a multi-step attack still does, i.e. the FGSM loss falls far *below* the PGD
@@ -340,6 +344,8 @@ class FastATCallback(ScheduledCallback):
         self._active_batch = True
         if max(eps_now.values()) <= 0.0:  # start of the ramp: the perturbation is exactly 0
             return
+        for v in self.target_views:  # before the attack clamps them into [0, 1] (one min/max pass per view)
+            validate_view(views[v], key=f"views[{v!r}]", batch_size=bsz)
 
         device = views[self.target_views[0]].device
         gen = self._generator(device, trainer.global_rank, counter, _STREAM_ATTACK)

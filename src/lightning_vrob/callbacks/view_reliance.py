@@ -4,7 +4,9 @@ View-reliance probe
 
 :class:`ViewRelianceProbe` measures, on a fixed probe set of training frames, how much the action loss
 depends on each camera view, cheaply and at every validation, so view collapse can be watched as it
-emerges between expensive closed-loop evaluations. It is the paper's Appendix C protocol:
+emerges between expensive closed-loop evaluations. It is the Appendix C protocol of the view-collapse paper
+(Waseda, Kurita and Echizen, "Does Adversarial Training Improve Generalization in Multi-View VLAs? Revealing and
+Mitigating View Collapse"):
 
 - **per-view adversarial sensitivity**: ``dloss_v = loss(x + delta_v) - loss(x)`` where ``delta_v`` is the
   Fast-AT attack (:func:`lightning_vrob.attacks.fgsm_rs`: one step, ``eps = 2/255``, step ``eps``, uniform
@@ -69,8 +71,8 @@ PROBE_METRICS: tuple[str, ...] = (
     "val/probe/blackout_dloss_third",
     "val/probe/blackout_dloss_wrist",
 )
-"""The probe's public metric names (DESIGN.md). It also logs ``val/probe/clean_loss``,
-``val/probe/blackout_share_third``, ``val/probe/seconds`` and ``val/probe/cost_fraction``."""
+"""The probe's metric names (public API: loggers, ``CollapseAlarm`` and the report read them). It also logs
+``val/probe/clean_loss``, ``val/probe/blackout_share_third``, ``val/probe/seconds`` and ``val/probe/cost_fraction``."""
 
 _FLOAT_DTYPES = (torch.float32, torch.float64)
 _PREFIX = "val/probe"

@@ -32,6 +32,7 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_warn
 from typing_extensions import override
 
+from lightning_vrob.batch import validate_view
 from lightning_vrob.callbacks._common import (
     ScheduledCallback,
     resolve_view_choice,
@@ -73,7 +74,9 @@ class ViewSwapCallback(ScheduledCallback):
 
     Raises:
         ValueError: an argument is invalid (the message names the argument and the value).
-        MisconfigurationException: a batch does not follow the batch contract.
+        MisconfigurationException: a batch is not a dict with ``batch["views"]`` holding both views.
+        BatchContractError: on a step it edits, a view it may replace that is not a float tensor (B, 3, H, W) of
+            finite values in ``[0, 1]`` (:func:`~lightning_vrob.batch.validate_view`: e.g. uint8 or 0-255 frames).
 
     A batch of size 1 cannot be swapped: the callback warns once and leaves such batches unchanged.
 
@@ -153,6 +156,8 @@ class ViewSwapCallback(ScheduledCallback):
             pl_module.log(f"{p}/active", float(active), on_step=True, on_epoch=False, batch_size=bsz)
         if not active:
             return
+        for v in self.target_views:  # the views it edits follow the contract (one min/max pass per view)
+            validate_view(views[v], key=f"views[{v!r}]", batch_size=bsz)
         device = views[VIEW_NAMES[0]].device
         gen = torch.Generator(device=device if self.mode == "noise" else "cpu")
         gen.manual_seed(mix_seed(self.seed, _STREAM_SWAP, trainer.global_rank, counter))

@@ -337,6 +337,15 @@ class MultiViewDataModule(LightningDataModule):
         return frozenset(s for s in starts if s is not None)
 
     @property
+    def render_details(self) -> frozenset[str]:
+        """The mesh details the training frames were rendered at (after setup): ``{"full"}`` for data made
+        elsewhere, ``{"faces<=N"}`` for demos generated at reduced detail. The closed-loop evaluation compares its
+        own render detail with this."""
+        self._require_setup("render_details")
+        assert self.train_dataset is not None
+        return frozenset(ep.render_detail for ep in self.train_dataset.episodes)
+
+    @property
     def action_dim(self) -> int:
         return self._require_setup("action_dim").action_dim
 

@@ -15,6 +15,12 @@ Output: one file per task, named like LIBERO, ``<task_name>_demo.hdf5``, in ``ou
     data/demo_i/obs/gripper_states    (N, 2);  obs/joint_states (N, 7)
     data/demo_i/actions (N, 7), states (N, D), robot_states (N, 9), rewards (N,), dones (N,)
 
+Render detail: ``mesh_detail`` (``"full"`` or a face budget per visual mesh, see
+:class:`lightning_vrob.sim.envs.SimEnv`) is recorded in the generator attribute (``mesh_detail``: ``"full"`` or
+``"faces<=N"``) and on every demo; a task file or part file made at another detail is never mixed in (the run
+refuses, naming the file). Physics, and therefore every action and state, is the same at any detail; only the
+frames differ.
+
 Resumable: every successful episode is first written to its own part file
 (``out/.parts/<task_name>/init_XXX.hdf5``, written to a temporary name, fsynced, then renamed), and every
 attempt is appended to ``attempts.jsonl`` there; a rerun skips finished and failed init states and merges the
@@ -182,7 +188,9 @@ def _write_episode(g: Any, ep: dict[str, np.ndarray], attrs: dict[str, Any], com
 
 
 # ------------------------------------------------------------------------------------------------ per task
-def _task_attrs(info: Any, image_size: int, wait_steps: int, fast_render: bool) -> dict[str, Any]:
+def _task_attrs(
+    info: Any, image_size: int, wait_steps: int, fast_render: bool, mesh_detail: str = "full"
+) -> dict[str, Any]:
     from libero.libero.envs.bddl_utils import get_problem_info
 
     problem = get_problem_info(info.bddl_file)
@@ -213,6 +221,7 @@ def _task_attrs(info: Any, image_size: int, wait_steps: int, fast_render: bool) 
         "image_size": image_size,
         "wait_steps": wait_steps,
         "fast_render": fast_render,
+        "mesh_detail": mesh_detail,
     }
     return {
         "env_name": problem["problem_name"],
@@ -259,6 +268,36 @@ def _episode_arrays(env: Any, ep: Any) -> dict[str, np.ndarray]:
         "rewards": rewards,
         "dones": dones,
     }
+
+
+def _recorded_detail(path: Path) -> str | None:
+    """The mesh detail a task file (generator attribute) or part file (demo attribute) was rendered at; None when
+    the file is absent or unreadable. Files written before the detail was recorded are ``"full"``."""
+    import h5py
+
+    if not path.exists():
+        return None
+    try:
+        with h5py.File(path, "r") as f:
+            data = f["data"]
+            gen = data.attrs.get("lightning_vrob_generator")
+            if gen is not None:
+                return str(json.loads(gen).get("mesh_detail", "full"))
+            demo = data.get("demo_0")
+            return "full" if demo is None else str(demo.attrs.get("mesh_detail", "full"))
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def _check_detail(files: Sequence[Path], detail: str) -> None:
+    for path in files:
+        got = _recorded_detail(path)
+        if got is not None and got != detail:
+            raise ValueError(
+                f"mesh_detail: {str(path)!r} holds demos rendered at mesh detail {got!r}, this run renders at "
+                f"{detail!r}; demos of two details are never mixed: use another output folder (the recipe's demo "
+                "cache is keyed by the detail) or the detail that file was made at"
+            )
 
 
 def _existing_indices(task_file: Path) -> dict[int, str]:
@@ -342,6 +381,7 @@ def generate_task(
     init_states: Sequence[int] | None = None,
     exclude_init_states: Sequence[int] = (),
     action_noise: float = 0.0,
+    mesh_detail: int | str | None = None,
 ) -> TaskReport:
     """Generate up to ``episodes`` successful demos of one task (resumable; see the module docstring).
 
@@ -365,13 +405,17 @@ def generate_task(
         exclude_init_states: init states never used for demos (kept for held-out evaluation).
         action_noise: DART-style noise injection: the executed action is the expert's plus Gaussian noise of
             this std on the arm dimensions, the stored label the clean expert action (0: plain demos).
+        mesh_detail: ``"full"`` (default) or a face budget per visual mesh for the rendered frames; recorded in
+            the files (see the module docstring).
 
     Returns:
         The :class:`TaskReport`.
 
     Raises:
-        ValueError: ``episodes`` < 1 or another argument out of range (the message names it).
+        ValueError: ``episodes`` < 1 or another argument out of range (the message names it); the task file or a
+            part file holds demos of another ``mesh_detail``.
     """
+    from lightning_vrob.sim._lod import mesh_detail_tag
     from lightning_vrob.sim.envs import NUM_WAIT_STEPS, libero_task_info, make_env
     from lightning_vrob.sim.expert import UnsupportedTaskError, run_expert
 
@@ -379,6 +423,7 @@ def generate_task(
         raise ValueError(f"episodes: expected an int >= 1, got {episodes!r}")
     comp = _compression(compression)
     _check_noise(action_noise)
+    detail = mesh_detail_tag(mesh_detail)
     info = libero_task_info(suite, task_id)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -387,7 +432,9 @@ def generate_task(
     report = TaskReport(suite, info.task_id, info.name)
     t0 = time.perf_counter()
     existing = _existing_indices(task_file)
-    parts = {int(p.stem.split("_")[1]) for p in parts_dir.glob("init_*.hdf5")} if parts_dir.exists() else set()
+    part_files = sorted(parts_dir.glob("init_*.hdf5")) if parts_dir.exists() else []
+    _check_detail([task_file, *part_files], detail)
+    parts = {int(p.stem.split("_")[1]) for p in part_files}
     attempts = {int(r["init_state"]): r for r in _read_jsonl(parts_dir / _ATTEMPTS)}
     if retry_failed:
         attempts = {i: r for i, r in attempts.items() if r.get("success")}
@@ -398,13 +445,13 @@ def generate_task(
     todo = [i for i in candidates if i not in done and i not in attempts]
     need = episodes - len(done)
     env = None
-    attrs = _task_attrs(info, image_size, NUM_WAIT_STEPS, True)
+    attrs = _task_attrs(info, image_size, NUM_WAIT_STEPS, True, detail)
     try:
         for idx in todo:
             if need <= 0:
                 break
             if env is None:
-                env = make_env(suite, task_id, image_size=image_size)
+                env = make_env(suite, task_id, image_size=image_size, mesh_detail=mesh_detail)
                 parts_dir.mkdir(parents=True, exist_ok=True)
             try:
                 noise = {"action_noise": action_noise, "noise_seed": seed * 1000 + idx} if action_noise else {}
@@ -421,6 +468,7 @@ def generate_task(
                     "init_state": ep.init_state,
                     "init_state_index": idx,
                     "action_noise": float(action_noise),
+                    "mesh_detail": detail,
                 }
 
                 def write(f: Any, arrays: dict[str, np.ndarray] = arrays, ep_attrs: dict[str, Any] = ep_attrs) -> None:
@@ -500,6 +548,7 @@ def generate_demos(
     init_states: Sequence[int] | None = None,
     exclude_init_states: Sequence[int] = (),
     action_noise: float = 0.0,
+    mesh_detail: int | str | None = None,
 ) -> list[TaskReport]:
     """Generate demos for several tasks (optionally in parallel processes) with a progress bar.
 
@@ -518,6 +567,7 @@ def generate_demos(
         init_states: candidate init states per task, in order (default all, ascending).
         exclude_init_states: init states kept out of the demos (the evaluation's held-out states).
         action_noise: DART noise std on executed arm actions (labels stay the clean expert actions).
+        mesh_detail: ``"full"`` (default) or a face budget per visual mesh for the frames (recorded in the files).
 
     Returns:
         One :class:`TaskReport` per task, in task order; also written to ``out_dir/generation_report.json``.
@@ -534,7 +584,10 @@ def generate_demos(
         raise ValueError(f"episodes_per_task: expected an int >= 1, got {episodes_per_task!r}")
     _compression(compression)
     _check_noise(action_noise)
+    from lightning_vrob.sim._lod import parse_mesh_detail
     from lightning_vrob.sim.envs import num_tasks
+
+    parse_mesh_detail(mesh_detail)
 
     n = num_tasks(suite)
     bad = [t for t in ids if t >= n]
@@ -549,6 +602,7 @@ def generate_demos(
         init_states=None if init_states is None else [int(i) for i in init_states],
         exclude_init_states=[int(i) for i in exclude_init_states],
         action_noise=float(action_noise),
+        mesh_detail=mesh_detail,
     )
     bar = tqdm(total=len(ids) * episodes_per_task, desc=f"{suite} demos", unit="demo", disable=not show_progress)
     reports: dict[int, TaskReport] = {}
@@ -627,11 +681,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--init-states", default=None, help="candidate init states per task, e.g. '0-19' (default all)")
     p.add_argument("--exclude-init-states", default="", help="init states kept out of the demos, e.g. '30-49'")
     p.add_argument("--action-noise", type=float, default=0.0, help="DART noise std on executed arm actions")
+    p.add_argument("--mesh-detail", default="full", help="'full' (default) or a face budget per visual mesh, e.g. 1000")
     options = vars(p.parse_args(argv))
     if options["init_states"] is not None:
         options["init_states"] = parse_tasks(options["init_states"], "--init-states")
     exclude = options["exclude_init_states"]
     options["exclude_init_states"] = parse_tasks(exclude, "--exclude-init-states") if exclude else ()
+    detail = options["mesh_detail"]
+    options["mesh_detail"] = int(detail) if detail.isdigit() else detail
     reports = generate_demos(**options)
     print(format_report(reports, options["episodes_per_task"]))
     return 0

@@ -26,11 +26,15 @@ from lightning_vrob.recipe.build import (
     build_datamodule,
     build_loggers,
     checkpoint_step,
+    eval_mesh_detail,
+    expand_run_names,
     heldout_init_states,
     load_init_weights,
+    locate_backbone,
     make_data,
     num_devices,
     plan_data,
+    prepare_run_dir,
     resolve_path,
     validate_config,
 )
@@ -56,6 +60,7 @@ __all__ = [
     "TrainConfig",
     "ViewSwapConfig",
     "load_init_weights",
+    "locate_backbone",
     "run",
     "run_and_print",
 ]
@@ -84,7 +89,22 @@ def _trainer(train: TrainConfig, data: DataConfig, run_dir: Path, callbacks: lis
     )
 
 
-def _describe(plan: Any, module: Any, callbacks: list, trainer: L.Trainer, eval_inits: list[int] | None) -> dict:
+def _build_module(model_kwargs: dict[str, Any], backbone: dict[str, Any]) -> Any:
+    """The policy; a checkpoint that cannot be loaded names ``--model.backbone``."""
+    from lightning_vrob.module import MultiViewVLAModule
+
+    try:
+        return MultiViewVLAModule(**model_kwargs)
+    except OSError as err:  # transformers' "could not find / connect": the option to change is the backbone
+        if backbone["source"] == "built-in":
+            raise
+        msg = f"--model.backbone: could not load {backbone['name']!r} ({backbone['source']}): {err}"
+        raise RecipeConfigError(msg) from err
+
+
+def _describe(
+    plan: Any, module: Any, callbacks: list, trainer: L.Trainer, eval_inits: list[int] | None, backbone: dict
+) -> dict:
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 
     cbs = []
@@ -105,6 +125,7 @@ def _describe(plan: Any, module: Any, callbacks: list, trainer: L.Trainer, eval_
         },
         "model": {
             "class": type(module).__name__,
+            "backbone": backbone,
             "trainable_parameters": sum(p.numel() for p in module.parameters() if p.requires_grad),
             "parameters": sum(p.numel() for p in module.parameters()),
         },
@@ -137,38 +158,48 @@ def run(
         dry_run: validate every option and build the data module, policy, callbacks and Trainer objects, then
             return a description of what would run, before any demo generation, file or training.
 
+    The run folder is ``train.output_dir/train.run_name`` after ``{recipe}`` (and ``{output_dir}`` in
+    ``train.init_from``) are replaced (:func:`~lightning_vrob.recipe.build.expand_run_names`); a fresh run in a
+    folder that holds another run's checkpoints is refused unless ``train.overwrite``
+    (:func:`~lightning_vrob.recipe.build.prepare_run_dir`); ``model.backbone`` is located first
+    (:func:`~lightning_vrob.recipe.build.locate_backbone`: ``model.backbone`` in the result says where from).
+
     Raises:
         RecipeConfigError: an option has a bad value (the message names ``--group.field``).
     """
-    from lightning_vrob.module import MultiViewVLAModule
-
     t0 = time.perf_counter()
+    train = expand_run_names(train, model)
     groups = RecipeConfig(data, model, train, at, swap, probe, rollout)
     warnings = validate_config(groups, dry_run=dry_run)
-    L.seed_everything(train.seed, workers=True, verbose=not dry_run)
+    rollout = dataclasses.replace(rollout, mesh_detail=eval_mesh_detail(data, rollout))  # null: the data's
     run_dir = resolve_path(train.output_dir) / train.run_name
+    warnings += prepare_run_dir(run_dir, train, dry_run=True)  # only checks: nothing is deleted yet
+    backbone = locate_backbone(model.backbone)
+    L.seed_everything(train.seed, workers=True, verbose=not dry_run)
     plan = plan_data(data, rollout, train.seed)
     config = dataclasses.asdict(groups)  # {group: {field: value}}, what config.json holds
 
     if dry_run:
-        dm = build_datamodule(plan.paths or [Path(j["out_dir"]) for j in plan.generate], data, model, train.seed)
-        module = MultiViewVLAModule(**config["model"])
         eval_inits = rollout.init_states
-        callbacks = build_callbacks(at, swap, probe, rollout, train, run_dir, eval_inits)
+        callbacks = build_callbacks(at, swap, probe, rollout, train, run_dir, eval_inits)  # cheap: options first
+        dm = build_datamodule(plan.paths or [Path(j["out_dir"]) for j in plan.generate], data, model, train.seed)
+        module = _build_module(config["model"], backbone)
         trainer = _trainer(train, data, run_dir, list(callbacks), build_loggers(train, run_dir))
-        out = _describe(plan, module, callbacks, trainer, eval_inits)
+        out = _describe(plan, module, callbacks, trainer, eval_inits, backbone)
         out.update(dry_run=True, run_dir=str(run_dir), datamodule=type(dm).__name__, warnings=warnings)
         out["seconds"] = round(time.perf_counter() - t0, 2)
         return out
 
     # every callback option is checked before anything is written or generated (cheap: no model, no data)
     build_callbacks(at, swap, probe, rollout, train, run_dir, rollout.init_states)
+    for line in prepare_run_dir(run_dir, train, dry_run=False):  # deletes the folder when overwrite says so
+        print(line)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(json.dumps(config, indent=2, default=str))
     paths, used = make_data(plan, data, train.seed)
     eval_inits = heldout_init_states(rollout, used) if rollout.enabled else None
     dm = build_datamodule(paths, data, model, train.seed)
-    module = MultiViewVLAModule(**config["model"])
+    module = _build_module(config["model"], backbone)
     if train.init_from:
         load_init_weights(module, train.init_from)
     callbacks = build_callbacks(at, swap, probe, rollout, train, run_dir, eval_inits)
@@ -178,11 +209,12 @@ def run(
         ckpt_path = str(last) if last.exists() else None
     trainer = _trainer(train, data, run_dir, callbacks, build_loggers(train, run_dir, checkpoint_step(ckpt_path)))
     t_fit = time.perf_counter()
-    trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path)
+    trainer.fit(module, datamodule=dm, ckpt_path=ckpt_path, weights_only=True)  # never unpickle code
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if torch.is_tensor(v) and v.numel() == 1}
     csv = next(iter(run_dir.glob("csv/metrics.csv")), None)
     out = {
         "run_dir": str(run_dir),
+        "backbone": backbone,
         "metrics_csv": str(csv) if csv else None,
         "metrics": metrics,
         "eval_init_states": eval_inits,

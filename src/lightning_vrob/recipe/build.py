@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,8 @@ from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelChec
 from lightning_vrob._cache import cache_root
 from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import ALL_LIBERO_SUITES, parse_condition
+from lightning_vrob.recipe._common import RecipeConfigError, _fail, resolve_path  # noqa: F401 - re-exported
+from lightning_vrob.recipe.backbone import hf_cache_dir, hub_offline, locate_backbone, probe_hub  # noqa: F401
 from lightning_vrob.recipe.config import (
     NUM_BENCHMARK_INIT_STATES,
     DataConfig,
@@ -31,22 +34,11 @@ from lightning_vrob.recipe.config import (
     TrainConfig,
     ViewSwapConfig,
 )
+from lightning_vrob.recipe.run_dir import expand_run_names, prepare_run_dir  # noqa: F401 - re-exported
+from lightning_vrob.sim._lod import parse_mesh_detail
 
 LOGGERS = ("csv", "tensorboard", "wandb")
 NORMALIZATIONS = ("bounds_q99", "mean_std", "none")
-
-
-class RecipeConfigError(ValueError):
-    """A recipe option has a bad value; the message starts with the option (``--group.field``)."""
-
-
-def _fail(option: str, msg: str) -> RecipeConfigError:
-    return RecipeConfigError(f"--{option}: {msg}")
-
-
-def resolve_path(p: str) -> Path:
-    """``~`` and ``$VARS`` expanded."""
-    return Path(os.path.expandvars(os.path.expanduser(p)))
 
 
 # ------------------------------------------------------------------------------------------------ validation
@@ -65,14 +57,57 @@ def _check_ids(option: str, ids: Sequence[int] | None, upper: int) -> None:
         raise _fail(option, f"expected a non-empty list of ints in [0, {upper}), got {ids!r}")
 
 
+def _check_dataset_path(p: Path) -> None:
+    """``data.source`` names a dataset the data module can read: an HDF5 file, a folder holding *.hdf5/*.h5 files
+    (searched recursively, as the data module does) or a LeRobot dataset folder (``meta/info.json``)."""
+    if not p.exists():
+        raise _fail("data.source", f"{str(p)!r} is neither 'generate'/'synthetic' nor an existing path")
+    from lightning_vrob.data.sources import find_hdf5_files, is_lerobot_dir
+
+    if p.is_dir():
+        if not is_lerobot_dir(p) and not find_hdf5_files(p):
+            content = sorted(x.name for x in p.iterdir())
+            shown = content[:10] + (["..."] if len(content) > 10 else [])
+            raise _fail(
+                "data.source",
+                f"directory {str(p)!r} holds no dataset: no LeRobot dataset (meta/info.json) and no *.hdf5/*.h5 "
+                f"files, searched recursively; it contains {shown}",
+            )
+        return
+    import h5py
+
+    if not h5py.is_hdf5(p):
+        raise _fail(
+            "data.source",
+            f"expected an HDF5 file (.hdf5/.h5), a directory of them or a LeRobot dataset directory; {str(p)!r} is a "
+            "file that is not HDF5",
+        )
+
+
+def _check_detail(option: str, value: Any) -> None:
+    try:
+        parse_mesh_detail(value)
+    except ValueError as err:
+        raise _fail(option, str(err).partition(": ")[2]) from None
+
+
+def eval_mesh_detail(data: DataConfig, rollout: RolloutConfig) -> int | str:
+    """The evaluation's render detail: ``rollout.mesh_detail``, else the training data's (``data.mesh_detail`` for
+    generated demos; ``full`` for a dataset made elsewhere, rendered with the meshes as authored)."""
+    if rollout.mesh_detail is not None:
+        return rollout.mesh_detail
+    return data.mesh_detail if data.source == "generate" else "full"
+
+
 def _check_data(data: DataConfig) -> None:
     src = data.source
-    if src not in ("generate", "synthetic") and not resolve_path(src).exists():
-        raise _fail("data.source", f"{src!r} is neither 'generate'/'synthetic' nor an existing path")
+    if src not in ("generate", "synthetic"):
+        _check_dataset_path(resolve_path(src))
     if src == "generate":
         _check_suites("data.suites", data.suites)
         _check_ids("data.tasks", data.tasks, 10)
         _check_ids("data.init_states", data.init_states, NUM_BENCHMARK_INIT_STATES)
+    _check_detail("data.mesh_detail", data.mesh_detail)
     if data.normalization not in NORMALIZATIONS:
         raise _fail("data.normalization", f"expected one of {list(NORMALIZATIONS)}, got {data.normalization!r}")
     if not 0 <= data.action_noise < 1:
@@ -86,6 +121,18 @@ def _check_data(data: DataConfig) -> None:
 
 def _check_train(train: TrainConfig, dry_run: bool) -> list[str]:
     warnings: list[str] = []
+    name = train.run_name
+    seps = [s for s in (os.sep, os.altsep, "/") if s]
+    if not isinstance(name, str) or name in ("", ".", "..") or any(s in name for s in seps):
+        raise _fail("train.run_name", f"expected one folder name (no '/', not '.' or '..'), got {name!r}")
+    if not isinstance(train.overwrite, bool):
+        raise _fail("train.overwrite", f"expected a bool, got {train.overwrite!r}")
+    if train.overwrite and train.ckpt_path is not None:
+        raise _fail(
+            "train.overwrite",
+            f"expected false when resuming (--train.ckpt_path {train.ckpt_path}): overwrite deletes the run folder, "
+            "resuming continues it",
+        )
     bad = [x for x in train.loggers if x not in LOGGERS]
     if bad or not train.loggers:
         raise _fail("train.loggers", f"expected a non-empty list from {list(LOGGERS)}, got {train.loggers!r}")
@@ -124,6 +171,8 @@ def _check_rollout(rollout: RolloutConfig, chunk_len: int) -> None:
     dup = set(rollout.conditions) & set(rollout.final_conditions)
     if dup:
         raise _fail("rollout.final_conditions", f"{sorted(dup)} are already in rollout.conditions")
+    if rollout.mesh_detail is not None:
+        _check_detail("rollout.mesh_detail", rollout.mesh_detail)
     if not 1 <= rollout.action_horizon <= chunk_len:
         raise _fail("rollout.action_horizon", f"expected 1..model.chunk_len={chunk_len}, got {rollout.action_horizon}")
 
@@ -138,6 +187,9 @@ def validate_config(config: RecipeConfig, *, dry_run: bool = False) -> list[str]
     Returns:
         Warnings: in a dry run, an ``init_from`` checkpoint that does not exist *yet* (its SFT preset has not
         run) is reported here instead of raising.
+
+    The checks that look at the machine rather than the options are separate: :func:`locate_backbone` (where
+    ``model.backbone`` comes from) and :func:`prepare_run_dir` (whether the run folder is free).
 
     Raises:
         RecipeConfigError: naming the first bad option (``--group.field``) and its value.
@@ -168,12 +220,15 @@ def demo_cache_root(data: DataConfig) -> Path:
 
 
 def demo_cache_dir(data: DataConfig, suite: str) -> Path:
-    """Cache folder of generated demos: one per suite, frame size, init-state choice and noise level."""
+    """Cache folder of generated demos: one per suite, frame size, init-state choice, noise level and mesh detail."""
     name = f"{suite}_{data.frame_size}px"
     if data.init_states is not None:
         name += "_inits" + "-".join(str(i) for i in data.init_states[:3]) + f"_n{len(data.init_states)}"
     if data.action_noise:
         name += f"_dart{data.action_noise:g}"
+    budget = parse_mesh_detail(data.mesh_detail, "data.mesh_detail")
+    if budget is not None:  # full detail adds nothing: caches made before the option existed stay valid
+        name += f"_faces{budget}"
     return demo_cache_root(data) / name
 
 
@@ -197,6 +252,7 @@ def plan_data(data: DataConfig, rollout: RolloutConfig, seed: int) -> DataPlan:
                     init_states=data.init_states,
                     exclude_init_states=exclude if suite in rollout.suites else [],
                     action_noise=data.action_noise,
+                    mesh_detail=data.mesh_detail,
                 )
             )
     elif data.source == "synthetic":
@@ -291,6 +347,28 @@ def callback_kwargs(group: Any, *leave_out: str) -> dict[str, Any]:
     return {f.name: getattr(group, f.name) for f in dataclasses.fields(group) if f.name not in leave_out}
 
 
+_ROLLOUT_ARGS = {"task_ids": "tasks", "every_n_steps": "every_n_validations", "image_size": "frame_size"}
+_ROLLOUT_ARGS |= {"max_steps": "max_episode_steps"}  # ClosedLoopEvalCallback / runner argument -> rollout field
+
+
+@contextmanager
+def _options_of(group: str, config: Any, field_of: Callable[[str], str | None] | None = None) -> Iterator[None]:
+    """Turn a callback's ``ValueError`` (``"<argument>: expected X, got Y"``) into a :class:`RecipeConfigError`
+    naming the recipe option (``--<group>.<field>``; ``field_of`` maps an argument to its field when the names
+    differ), or the group when no field matches."""
+    try:
+        yield
+    except RecipeConfigError:
+        raise
+    except ValueError as err:
+        msg = str(err)
+        arg, sep, rest = msg.partition(":")
+        name = (field_of(arg) if field_of is not None else None) or arg
+        if sep and name in {f.name for f in dataclasses.fields(config)}:
+            raise _fail(f"{group}.{name}", rest.strip()) from None
+        raise _fail(group, msg) from None
+
+
 def build_callbacks(
     at: FastATConfig,
     swap: ViewSwapConfig,
@@ -300,7 +378,11 @@ def build_callbacks(
     run_dir: Path,
     eval_init_states: list[int] | None = None,
 ) -> list[Callback]:
-    """Callbacks of a run in the order the paper composes them (swap edits the batch before the attack)."""
+    """Callbacks of a run in the order the paper composes them (swap edits the batch before the attack).
+
+    Raises:
+        RecipeConfigError: a callback refuses an option; the message names it (``--at.eps: expected ...``).
+    """
     from lightning_vrob.callbacks import ClosedLoopEvalCallback, FastATCallback, ViewRelianceProbe, ViewSwapCallback
     from lightning_vrob.callbacks.view_swap import at_plus_swap
 
@@ -308,6 +390,11 @@ def build_callbacks(
     at_kwargs = callback_kwargs(at, "enabled", "prob")
     swap_kwargs = callback_kwargs(swap, "enabled", "prob", "exclusive_with_at")
     if at.enabled and swap.enabled:
+        # each group's options first, on its own (a bad --at.eps is not a --swap.prob error)
+        with _options_of("at", at):
+            FastATCallback(prob=at.prob, schedule_seed=train.seed, **at_kwargs)
+        with _options_of("swap", swap):
+            ViewSwapCallback(prob=swap.prob, schedule_seed=train.seed, **swap_kwargs)
         # one owner of the AT/Swap composition rule (shared schedule seed, disjoint windows when exclusive)
         try:
             at_cb, swap_cb = at_plus_swap(
@@ -322,28 +409,32 @@ def build_callbacks(
             raise _fail("swap.prob", str(err)) from None
         cbs += [swap_cb, at_cb]  # swap edits the batch before the attack
     elif swap.enabled:
-        cbs.append(ViewSwapCallback(prob=swap.prob, schedule_seed=train.seed, **swap_kwargs))
+        with _options_of("swap", swap):
+            cbs.append(ViewSwapCallback(prob=swap.prob, schedule_seed=train.seed, **swap_kwargs))
     elif at.enabled:
-        cbs.append(FastATCallback(prob=at.prob, schedule_seed=train.seed, **at_kwargs))
+        with _options_of("at", at):
+            cbs.append(FastATCallback(prob=at.prob, schedule_seed=train.seed, **at_kwargs))
     if probe.enabled:
         alarm_fields = [f.name for f in dataclasses.fields(probe) if f.name.startswith("alarm")]
         probe_kwargs = callback_kwargs(probe, "enabled", "seed", *alarm_fields)
-        cbs.append(ViewRelianceProbe(seed=train.seed if probe.seed is None else probe.seed, **probe_kwargs))
+        with _options_of("probe", probe):
+            cbs.append(ViewRelianceProbe(seed=train.seed if probe.seed is None else probe.seed, **probe_kwargs))
         if probe.alarm:
             from lightning_vrob.callbacks import CollapseAlarm
 
-            cbs.append(
-                CollapseAlarm(
-                    monitors=tuple(probe.alarm_monitors),
-                    low=1.0 - probe.alarm_threshold,
-                    high=probe.alarm_threshold,
-                    patience=probe.alarm_patience,
-                    require=probe.alarm_require,
-                    action=probe.alarm_action,
-                    swap_increment=probe.alarm_swap_increment,
-                    max_swap_prob=probe.alarm_max_swap_prob,
+            with _options_of("probe", probe, lambda a: "alarm_threshold" if a in ("low", "high") else "alarm_" + a):
+                cbs.append(
+                    CollapseAlarm(
+                        monitors=tuple(probe.alarm_monitors),
+                        low=1.0 - probe.alarm_threshold,
+                        high=probe.alarm_threshold,
+                        patience=probe.alarm_patience,
+                        require=probe.alarm_require,
+                        action=probe.alarm_action,
+                        swap_increment=probe.alarm_swap_increment,
+                        max_swap_prob=probe.alarm_max_swap_prob,
+                    )
                 )
-            )
     if rollout.enabled:
         inits = eval_init_states if eval_init_states is not None else rollout.init_states
         if inits is None:
@@ -370,23 +461,27 @@ def build_callbacks(
             # the recipe monitors no rollout metric: nothing needs values carried to validations without rollouts
             carry_forward=False,
             train_overlap=rollout.train_overlap,
+            mesh_detail="full" if rollout.mesh_detail is None else rollout.mesh_detail,
+            render_detail_check=rollout.render_detail_check,
         )
-        cbs.append(
-            ClosedLoopEvalCallback(
-                conditions=rollout.conditions,
-                every_n_steps=train.val_every_n_steps * rollout.every_n_validations,
-                **common,
-            )
-        )
-        if rollout.final_conditions:
+        with _options_of("rollout", rollout, _ROLLOUT_ARGS.get):
             cbs.append(
                 ClosedLoopEvalCallback(
-                    conditions=rollout.final_conditions,
-                    every_n_steps=train.max_steps,
-                    dirpath=run_dir / "closed_loop_final",
+                    conditions=rollout.conditions,
+                    every_n_steps=train.val_every_n_steps * rollout.every_n_validations,
                     **common,
                 )
             )
+        if rollout.final_conditions:
+            with _options_of("rollout", rollout, {**_ROLLOUT_ARGS, "conditions": "final_conditions"}.get):
+                cbs.append(
+                    ClosedLoopEvalCallback(
+                        conditions=rollout.final_conditions,
+                        every_n_steps=train.max_steps,
+                        dirpath=run_dir / "closed_loop_final",
+                        **common,
+                    )
+                )
     cbs.append(
         ModelCheckpoint(
             dirpath=run_dir / "checkpoints",

@@ -37,6 +37,9 @@ class DataConfig:
         frame_size: stored frame size for ``generate``/``synthetic`` (paper: 224 raw frames).
         cache_dir: where generated demos are cached (reused between runs; null: ``demos`` under the cache root,
             ``$VROB_CACHE`` if set, else ``~/.cache/lightning_vrob``).
+        mesh_detail: render detail of ``generate``'s frames: ``full`` (meshes as authored) or a face budget per
+            visual mesh (e.g. 1000: frames ~4x cheaper on a CPU, trajectories identical; ``SimEnv``). Recorded in
+            the demos and part of their cache folder; the evaluation follows it (``rollout.mesh_detail``).
         batch_size: per-device batch size (paper: 32).
         num_workers: DataLoader workers.
         val_fraction: fraction of episodes held out for validation (split by episode).
@@ -61,6 +64,7 @@ class DataConfig:
     action_noise: float = 0.0
     frame_size: int = 224
     cache_dir: str | None = None
+    mesh_detail: int | str = "full"
     batch_size: int = 32
     num_workers: int = 4
     val_fraction: float = 0.05
@@ -81,7 +85,9 @@ class ModelConfig:
     Attributes:
         backbone: ``tiny-qwen3.5`` (random tiny Qwen3.5 + the real tokenizer, offline), ``cnn``,
             ``mobilenet`` (ImageNet MobileNetV2 pair), or a local path / hub id of a Qwen3.5, Qwen3-VL or
-            PaliGemma checkpoint (paper: Qwen/Qwen3.5-0.8B).
+            PaliGemma checkpoint (paper: Qwen/Qwen3.5-0.8B). The dry run says where it comes from (``built-in``,
+            ``local path``, ``hf cache`` or ``download``); a hub id that is neither cached nor downloadable
+            (``HF_HUB_OFFLINE=1``, or the hub unreachable) is refused before anything is built.
         head: ``oft`` (L1 regression of the chunk, paper's primary) or ``flow`` (PI-style flow matching).
         chunk_len: action chunk length (paper: 8).
         action_dim: action dimension (LIBERO: 7).
@@ -136,13 +142,22 @@ class TrainConfig:
         precision: Lightning precision (paper: bf16-mixed; use 32-true on CPU).
         devices, strategy, accelerator, num_nodes: passed to ``lightning.Trainer`` (``--train.strategy ddp``).
         seed: global seed.
-        output_dir, run_name: logs/checkpoints go to ``output_dir/run_name``.
+        output_dir: where the run folders are: logs and checkpoints go to ``output_dir/run_name``.
+        run_name: the run folder's name (one folder name). ``{recipe}`` in it stands for the recipe of
+            ``model.head``: ``qwen_oft`` (``oft``) or ``qwen_pi`` (``flow``), so the two recipes' runs of a preset
+            never share a folder (``sft.yaml``: ``runs/qwen_oft_sft`` and ``runs/qwen_pi_sft``).
         loggers: any of ``csv``, ``tensorboard``, ``wandb`` (W&B offline unless WANDB_MODE says otherwise).
         val_every_n_steps: validation (val loss, probe, rollouts) every N optimiser steps.
         checkpoint_every_n_steps: save ``last.ckpt`` (and keep every checkpoint) every N steps.
         init_from: checkpoint whose weights initialise the policy (SFT -> X continuations); the optimiser,
-            schedule and step counter start fresh.
-        ckpt_path: resume a run (``last`` = the run's ``last.ckpt``), as ``Trainer.fit(ckpt_path=...)``.
+            schedule and step counter start fresh. ``{output_dir}`` and ``{recipe}`` are replaced as in
+            ``run_name`` (the continuation presets: ``{output_dir}/{recipe}_sft_init/checkpoints/last.ckpt``, the
+            same recipe's SFT run).
+        ckpt_path: resume a run (``last`` = the run's ``last.ckpt``), as ``Trainer.fit(ckpt_path=...)``; read with
+            ``torch.load(weights_only=True)``.
+        overwrite: start a fresh run in a run folder that already holds checkpoints, deleting the folder first.
+            Without it such a run is refused (resume it with ``ckpt_path: last``, or choose another ``run_name``),
+            so a run never mixes its checkpoints, config and logs with another run's.
         log_every_n_steps: logging interval.
         limit_val_batches: cap validation batches (float fraction or int count).
     """
@@ -156,12 +171,13 @@ class TrainConfig:
     num_nodes: int = 1
     seed: int = 42
     output_dir: str = "runs"
-    run_name: str = "qwen_oft_sft"
+    run_name: str = "{recipe}"
     loggers: list[str] = field(default_factory=lambda: ["csv"])
     val_every_n_steps: int = 1000
     checkpoint_every_n_steps: int = 1000
     init_from: str | None = None
     ckpt_path: str | None = None
+    overwrite: bool = False
     log_every_n_steps: int = 10
     limit_val_batches: float | int = 1.0
 
@@ -312,6 +328,10 @@ class RolloutConfig:
         train_overlap: ``raise`` (default) or ``warn`` when an evaluated init state was a training episode.
         reset: env reset between episodes, ``hard`` (rebuild from XML, LIBERO's official protocol) or ``soft``
             (faster); null: the runner's default.
+        mesh_detail: render detail of the evaluation's frames (``full`` or a face budget per visual mesh); null:
+            the training data's (``data.mesh_detail`` for generated demos, ``full`` for a dataset made elsewhere).
+        render_detail_check: ``raise`` (default) or ``warn`` when the training frames were rendered at another
+            mesh detail than the evaluation's.
     """
 
     enabled: bool = False
@@ -335,6 +355,8 @@ class RolloutConfig:
     plots: bool = True
     train_overlap: Literal["raise", "warn"] = "raise"
     reset: Literal["hard", "soft"] | None = None
+    mesh_detail: int | str | None = None
+    render_detail_check: Literal["raise", "warn"] = "raise"
 
 
 @dataclass
@@ -356,6 +378,9 @@ class RecipeConfig:
     probe: ProbeConfig = field(default_factory=ProbeConfig)
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
 
+
+RECIPES: dict[str, str] = {"oft": "qwen_oft", "flow": "qwen_pi"}
+"""The recipe of each ``model.head`` (``recipes/<recipe>.py``): what ``{recipe}`` in ``train.run_name`` stands for."""
 
 NUM_BENCHMARK_INIT_STATES = 50
 """Init states per LIBERO task (``benchmark.get_task_init_states``)."""

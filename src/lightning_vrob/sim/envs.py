@@ -44,6 +44,7 @@ import numpy as np
 
 from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import ALL_LIBERO_SUITES
+from lightning_vrob.sim._lod import MeshDetailReport, mesh_detail_tag, parse_mesh_detail, reduce_visual_meshes
 from lightning_vrob.sim._mujoco import ModelSnapshot, model_snapshot
 from lightning_vrob.sim._mujoco import quat_xyzw_to_axis_angle as quat_to_axis_angle  # public name, kept
 from lightning_vrob.sim._physics import single_forward_step
@@ -153,9 +154,15 @@ class SimEnv:
             default ``hard_reset=True`` does; False (default) reuses the model (``sim.reset()``, ~0.3 s instead of
             3.5-6 s), with model edits undone and robosuite's leftover gripper command cleared. Both give the same
             state and frames (``benchmarks/reset_check.py``). Settable after construction (``env.hard_reset``).
+        mesh_detail: ``"full"`` / None (default: meshes as authored) or a face budget per visual mesh: every mesh
+            only non-colliding geoms use is decimated to at most that many faces at build (``sim._lod``; collision
+            meshes, inertias and trajectories unchanged bit for bit). A render setting that is part of the
+            protocol: data generated at one detail records it and evaluation checks it. Settable after
+            construction (``env.mesh_detail = 1000``; going back to ``"full"`` rebuilds the env).
 
     Raises:
-        ValueError: ``image_size`` not a positive int, ``cameras`` empty or naming a camera the scene lacks.
+        ValueError: ``image_size`` not a positive int, ``cameras`` empty or naming a camera the scene lacks,
+            ``mesh_detail`` neither ``"full"`` nor an int >= 16.
     """
 
     def __init__(
@@ -171,6 +178,7 @@ class SimEnv:
         single_forward: bool = True,
         wait_steps: int = NUM_WAIT_STEPS,
         hard_reset: bool = False,
+        mesh_detail: int | str | None = None,
     ) -> None:
         if not is_int(image_size, 8, numpy=True):
             raise ValueError(f"image_size: expected an int >= 8, got {image_size!r}")
@@ -189,6 +197,8 @@ class SimEnv:
         self.single_forward = _check_flag(single_forward, "single_forward")
         self.wait_steps = int(wait_steps)
         self.hard_reset = _check_flag(hard_reset, "hard_reset")
+        self._mesh_detail = parse_mesh_detail(mesh_detail)
+        self.mesh_report: MeshDetailReport | None = None
         self.raw_env: Any = None
         self._shift: Any = None
         self._dirty = False
@@ -202,6 +212,9 @@ class SimEnv:
     def _open(self) -> None:
         self.raw_env = self._build()
         sim = self.raw_env.sim
+        self.mesh_report = None
+        if self._mesh_detail is not None:  # before the render context uploads the meshes
+            self._reduce_meshes()
         if getattr(self.raw_env, "_vrob_deferred_renderer", False):
             attach_offscreen_renderer(self.raw_env, msaa=not self.fast_render)
         missing = [c for c in self.cameras.values() if c not in _camera_names(sim.model)]
@@ -219,72 +232,42 @@ class SimEnv:
         close_at_exit(self)
 
     @classmethod
-    def from_robosuite(
-        cls,
-        env_name: str,
-        *,
-        instruction: str | None = None,
-        max_steps: int = 400,
-        image_size: int = 128,
-        robots: str | Sequence[str] = "Panda",
-        cameras: Mapping[str, str] | None = None,
-        fast_render: bool = True,
-        wait_steps: int = NUM_WAIT_STEPS,
-        hard_reset: bool = False,
-        **make_kwargs: Any,
-    ) -> SimEnv:
-        """Adapter over any robosuite task built with ``robosuite.make`` (OSC_POSE control, 20 Hz).
+    def from_robosuite(cls, env_name: str, **kwargs: Any) -> SimEnv:
+        """Adapter over any robosuite task built with ``robosuite.make`` (OSC_POSE control, 20 Hz); ``reset(init_state=k)``
+        seeds robosuite's own randomised placement with ``k``. Arguments: :func:`lightning_vrob.sim._robosuite.adapter`."""
+        from lightning_vrob.sim._robosuite import adapter
 
-        ``reset(init_state=k)`` seeds robosuite's own randomised placement with ``k``.
+        return adapter(cls, env_name, **kwargs)
 
-        Args:
-            env_name: robosuite env name, e.g. ``"Lift"``, ``"Stack"``, ``"PickPlaceCan"``.
-            instruction: language instruction (default: a short one for known tasks, else the env name).
-            max_steps: policy steps allowed per episode.
-            image_size: rendered frame size.
-            robots: robot name(s).
-            cameras: view -> camera name (default agentview / robot0_eye_in_hand).
-            fast_render: MSAA and reflections off.
-            wait_steps: no-op steps after reset.
-            hard_reset: rebuild the env at every reset (see :class:`SimEnv`).
-            **make_kwargs: passed to ``robosuite.make``.
-        """
-        require_libero()
-        import robosuite
+    def _reduce_meshes(self) -> None:
+        import mujoco
 
-        if not isinstance(env_name, str) or env_name not in robosuite.ALL_ENVIRONMENTS:
-            raise ValueError(
-                f"env_name: unknown robosuite env {env_name!r}; known: {sorted(robosuite.ALL_ENVIRONMENTS)}"
-            )
-        text = instruction or _ROBOSUITE_INSTRUCTIONS.get(env_name, env_name)
-        info = TaskInfo("robosuite", 0, env_name, text, "", 0, int(max_steps))
+        self.mesh_report = reduce_visual_meshes(self.sim.model, self._mesh_detail)
+        rc = self.render_context
+        if rc is not None and self.mesh_report.changed_ids:  # a context made by the builder: re-upload
+            make_current(rc)
+            for mid in self.mesh_report.changed_ids:
+                mujoco.mjr_uploadMesh(self.sim.model._model, rc.con, mid)
 
-        def build() -> Any:
-            kwargs = dict(
-                robots=robots,
-                controller_configs=robosuite.load_controller_config(default_controller="OSC_POSE"),
-                has_renderer=False,
-                has_offscreen_renderer=False,  # attached by SimEnv with MSAA already set
-                use_camera_obs=False,
-                ignore_done=True,
-                hard_reset=False,
-                control_freq=20,
-                horizon=100_000,
-            )
-            kwargs.update(make_kwargs)
-            env = robosuite.make(env_name, **kwargs)
-            env._vrob_deferred_renderer = True
-            return env
+    @property
+    def mesh_detail(self) -> str:
+        """The render detail of the visual meshes: ``"full"`` or ``"faces<=N"`` (what data files record)."""
+        return mesh_detail_tag(self._mesh_detail)
 
-        return cls(
-            build,
-            info,
-            image_size=image_size,
-            cameras=cameras,
-            fast_render=fast_render,
-            wait_steps=wait_steps,
-            hard_reset=hard_reset,
-        )
+    @mesh_detail.setter
+    def mesh_detail(self, value: int | str | None) -> None:
+        budget = parse_mesh_detail(value)
+        if budget == self._mesh_detail:
+            return
+        from_full = self._mesh_detail is None
+        self._mesh_detail = budget
+        if self.raw_env is None:
+            return
+        if from_full:  # the live model still holds the authored meshes: reduce them in place
+            self._reduce_meshes()
+        else:  # a detail is always made from the authored meshes (never a reduced mesh reduced again): rebuild
+            self.close()
+            self._open()
 
     # ------------------------------------------------------------------ properties
     @property
@@ -588,19 +571,6 @@ def _camera_names(model: Any) -> list[str]:
     return [model.camera_id2name(i) for i in range(model.ncam)]
 
 
-_ROBOSUITE_INSTRUCTIONS = {
-    "Lift": "lift the red cube",
-    "Stack": "stack the red cube on the green cube",
-    "PickPlaceCan": "put the can in its bin",
-    "PickPlaceMilk": "put the milk carton in its bin",
-    "PickPlaceBread": "put the bread in its bin",
-    "PickPlaceCereal": "put the cereal box in its bin",
-    "NutAssemblySquare": "fit the square nut on its peg",
-    "NutAssemblyRound": "fit the round nut on its peg",
-    "Door": "open the door",
-}
-
-
 def make_env(
     suite: str,
     task_id: int,
@@ -611,6 +581,7 @@ def make_env(
     wait_steps: int = NUM_WAIT_STEPS,
     render: bool = True,
     hard_reset: bool = False,
+    mesh_detail: int | str | None = None,
 ) -> SimEnv:
     """Build the adapter for a task of a LIBERO suite or of a suite added with :func:`register_suite`.
 
@@ -626,18 +597,21 @@ def make_env(
         wait_steps: no-op steps after each reset.
         render: False builds no render context at all (expert rollouts, state-only replay).
         hard_reset: rebuild the env at every reset like LIBERO's default (see :class:`SimEnv`).
+        mesh_detail: ``"full"`` (default) or a face budget per visual mesh (see :class:`SimEnv`).
 
     Raises:
-        ValueError: unknown suite or task id, or ``hard_reset`` not a bool.
+        ValueError: unknown suite or task id, ``hard_reset`` not a bool, a bad ``mesh_detail``.
         ModuleNotFoundError: the ``sim`` extra is not installed.
     """
     hard_reset = _check_flag(hard_reset, "hard_reset")
+    parse_mesh_detail(mesh_detail)  # fail before building anything
     # what the frames look like, given to a registered suite's factory and to the LIBERO adapter alike
     frames = {"image_size": image_size, "cameras": cameras, "fast_render": fast_render, "wait_steps": wait_steps}
     factory = suite_factory(suite, task_id) if isinstance(suite, str) else None
     if factory is not None:
         env = factory(int(task_id), render=render, **frames)
         env.hard_reset = hard_reset  # SimEnv rebuilds through its own build callable: no factory support needed
+        env.mesh_detail = mesh_detail  # reduced in place (and re-uploaded): no factory support needed either
         return env
     if not isinstance(suite, str) or not suite.startswith("libero"):
         raise ValueError(
@@ -665,7 +639,7 @@ def make_env(
         wrapper.env._vrob_deferred_renderer = bool(render)
         return wrapper.env
 
-    return SimEnv(build, info, init_states=init_states, hard_reset=hard_reset, **frames)
+    return SimEnv(build, info, init_states=init_states, hard_reset=hard_reset, mesh_detail=mesh_detail, **frames)
 
 
 make_libero_env = make_env

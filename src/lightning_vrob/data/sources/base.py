@@ -45,6 +45,9 @@ class EpisodeInfo:
         benchmark_suite: the benchmark suite of the task (``"libero_spatial"``; the generator's file attribute
             ``lightning_vrob_generator``), or None when unknown.
         benchmark_task_id: the task's index in that suite, or None when unknown.
+        render_detail: the mesh detail its frames were rendered at (``"full"`` or ``"faces<=N"``, see
+            :class:`lightning_vrob.sim.envs.SimEnv`): what the generator recorded, else ``"full"`` (LIBERO's own
+            files and LeRobot ports are rendered with the meshes as authored).
     """
 
     key: str
@@ -56,6 +59,7 @@ class EpisodeInfo:
     init_state: int | None = None
     benchmark_suite: str | None = None
     benchmark_task_id: int | None = None
+    render_detail: str = "full"
 
     @property
     def start(self) -> tuple[str, int, int] | None:

@@ -191,6 +191,7 @@ class HDF5Source(EpisodeSource):
             gen = generator_info(data.attrs, where)
             self.benchmark_suite: str | None = None if gen.get("suite") is None else str(gen["suite"])
             self.benchmark_task_id = _optional_int(gen.get("task_id"), f"'task_id' in {GENERATOR_ATTR!r} of {where}")
+            self.render_detail = str(gen.get("mesh_detail", "full"))
             demos = sorted((k for k in data.keys() if isinstance(data[k], h5py.Group)), key=_demo_sort_key)
             if not demos:
                 raise DataFormatError(f"no demo groups under 'data' in {where}; keys: {sorted(data.keys())}")
@@ -260,6 +261,7 @@ class HDF5Source(EpisodeSource):
                         init_state=_optional_int(g.attrs.get("init_state_index"), f"'init_state_index' of {ctx}"),
                         benchmark_suite=self.benchmark_suite,
                         benchmark_task_id=self.benchmark_task_id,
+                        render_detail=self.render_detail,
                     )
                 )
         dims = {a.shape[1] for a in self._actions}

@@ -67,6 +67,7 @@ class Finished:
     instruction: str
     shift: dict[str, Any] | None
     sim_seconds: float
+    timing: dict[str, float] | None = None  # ChunkedEpisodeEnv.timing: seconds per part of the episode
 
 
 @dataclass(frozen=True)
@@ -126,7 +127,7 @@ def worker_main(
                     conn.send(
                         Finished(
                             bool(terminated), int(info["steps"]), time.perf_counter() - t_start, path,
-                            info["instruction"], env.shift_description(), env.sim_seconds,
+                            info["instruction"], env.shift_description(), env.sim_seconds, dict(env.timing),
                         )
                     )  # fmt: skip
                 else:

@@ -47,6 +47,11 @@ def reset_env_kwargs(reset: str | None) -> dict[str, Any]:
     return {"hard_reset": reset == "hard"}
 
 
+TIMING_PARTS = ("build", "reset", "physics", "render")
+"""Where a worker's time goes, per episode: env builds, resets (init state, shift, wait steps), control steps,
+frames."""
+
+
 try:  # gymnasium comes with the ``sim`` extra (LIBERO depends on it)
     from gymnasium import Env as _EnvBase
 except ModuleNotFoundError:  # pragma: no cover - without the sim extra nothing here can run anyway
@@ -68,6 +73,8 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         max_steps: step limit override (default: the suite's).
         reset: ``"soft"`` or ``"hard"`` simulator resets (see :data:`RESET_MODES`); None: the env builder's
             default.
+        mesh_detail: ``"full"`` or a face budget per visual mesh (``make_env(..., mesh_detail=...)``); None: the
+            builder's default (full).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
@@ -78,6 +85,7 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         action_horizon: int = DEFAULT_ACTION_HORIZON,
         max_steps: int | None = None,
         reset: str | None = None,
+        mesh_detail: int | str | None = None,
     ) -> None:
         from lightning_vrob._optional import require
 
@@ -89,6 +97,10 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         self.max_steps_override = max_steps
         self.reset_mode = reset
         self._build_kwargs = reset_env_kwargs(reset)
+        if mesh_detail is not None:
+            from lightning_vrob.sim._lod import parse_mesh_detail
+
+            self._build_kwargs["mesh_detail"] = parse_mesh_detail(mesh_detail)
         img = spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8)
         self.observation_space = spaces.Dict(
             {"third": img, "wrist": img, "proprio": spaces.Box(-np.inf, np.inf, (8,), np.float32)}
@@ -103,6 +115,7 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         self._limit = 0
         self._obs: dict[str, np.ndarray] | None = None
         self.sim_seconds = 0.0  # time spent in physics + rendering (for the benchmark's overhead ratio)
+        self.timing = dict.fromkeys(TIMING_PARTS, 0.0)  # this episode's seconds per part (RolloutStats sums them)
 
     def _env_for(self, spec: EpisodeSpec) -> Any:
         from lightning_vrob.sim.envs import make_env
@@ -110,17 +123,21 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         cur = self.sim_env
         if cur is not None and self._env_key == (spec.suite, spec.task_id):
             return cur
+        t0 = time.perf_counter()
         if cur is not None:  # close (and collect) the old env before the next one: no stale EGL frames
             cur.close()
             self.sim_env = None
         self.sim_env = make_env(spec.suite, spec.task_id, image_size=self.image_size, **self._build_kwargs)
         self._env_key = (spec.suite, spec.task_id)
+        self.timing["build"] += time.perf_counter() - t0
         return self.sim_env
 
     def _observe(self, frames: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
         env = self.sim_env
         if frames is None:
+            t0 = time.perf_counter()
             frames = env.render(("third", "wrist"))
+            self.timing["render"] += time.perf_counter() - t0
         return {"third": frames["third"], "wrist": frames["wrist"], "proprio": env.proprio()}
 
     def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None) -> tuple[dict, dict]:
@@ -128,12 +145,14 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         spec = opts.get("spec")
         if not isinstance(spec, EpisodeSpec):
             raise ValueError(f"options['spec']: expected an EpisodeSpec, got {type(spec).__name__}")
+        self.timing = dict.fromkeys(TIMING_PARTS, 0.0)
         env = self._env_for(spec)
         self.spec_ = spec
         self._shift = _make_shift(spec)
         self._video = bool(opts.get("video", False))
         t0 = time.perf_counter()
         env.reset(spec.init_state, seed=spec.seed if seed is None else int(seed), shift=self._shift)
+        self.timing["reset"] += time.perf_counter() - t0
         self._limit = env.max_steps if self.max_steps_override is None else int(self.max_steps_override)
         self._obs = self._observe()
         self.sim_seconds = time.perf_counter() - t0
@@ -158,7 +177,9 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         for a in chunk[: self.action_horizon]:
             if success or env.steps >= self._limit:
                 break
+            t_step = time.perf_counter()
             _, ok = env.step(np.clip(a, -1.0, 1.0))
+            self.timing["physics"] += time.perf_counter() - t_step
             success = success or ok
             if self._video:
                 self._frames.append(self._video_frame(self._observe()))

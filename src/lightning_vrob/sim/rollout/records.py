@@ -75,6 +75,8 @@ class EpisodeResult:
         worker: index of the worker that ran it.
         shift: parameters the env shift applied (``Shift.describe()``), or None.
         attempts: how many times the episode was started (2 after a worker death and its retry).
+        mesh_detail: the render detail of the frames the policy saw (``"full"`` or ``"faces<=N"``; records
+            written before it was recorded are ``"full"``).
     """
 
     suite: str
@@ -92,6 +94,7 @@ class EpisodeResult:
     worker: int = -1
     shift: dict[str, Any] | None = None
     attempts: int = 1
+    mesh_detail: str = "full"
 
     @property
     def spec(self) -> EpisodeSpec:
@@ -111,10 +114,12 @@ class EpisodeResult:
         wall_s: float = 0.0,
         worker: int = -1,
         attempts: int = 1,
+        mesh_detail: str = "full",
     ) -> EpisodeResult:
         return cls(
             spec.suite, spec.task_id, spec.init_state, spec.condition, spec.seed, spec.severity,
             success=False, steps=steps, wall_s=wall_s, error=error, worker=worker, attempts=attempts,
+            mesh_detail=mesh_detail,
         )  # fmt: skip
 
     def to_json(self) -> str:
@@ -291,3 +296,33 @@ def check_train_overlap(
             raise ValueError(msg)
         warnings.warn(msg, UserWarning, stacklevel=3)
     return overlap
+
+
+def check_render_detail(
+    train_details: Iterable[str], eval_detail: str, mode: str = "raise", *, flag: str = "render_detail_check"
+) -> None:
+    """Refuse (or warn about) an evaluation rendered at another mesh detail than the training frames.
+
+    Args:
+        train_details: the details the training frames were rendered at (``"full"``, ``"faces<=N"``; e.g.
+            ``MultiViewDataModule.render_details``).
+        eval_detail: the evaluation's (the same tags).
+        mode: ``"raise"`` or ``"warn"``.
+        flag: the option that switches to ``"warn"`` (named in the message).
+
+    Raises:
+        ValueError: the details differ and ``mode == "raise"``.
+    """
+    details = sorted(set(train_details))
+    other = [d for d in details if d != eval_detail]
+    if not other:
+        return
+    msg = (
+        f"mesh_detail: the training frames were rendered at mesh detail {details}, this evaluation renders at "
+        f"{eval_detail!r}: a policy evaluated on frames unlike its training frames measures the render change too. "
+        f"Evaluate with mesh_detail={other[0]!r} (the recipe: --rollout.mesh_detail), or {flag}='warn' to "
+        "evaluate anyway"
+    )
+    if mode == "raise":
+        raise ValueError(msg)
+    warnings.warn(msg, stacklevel=2)

@@ -8,7 +8,7 @@ import multiprocessing as mp
 import os
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import wait
 from pathlib import Path
@@ -18,6 +18,7 @@ import numpy as np
 
 from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import is_view_intervention
+from lightning_vrob.sim._lod import mesh_detail_tag
 from lightning_vrob.sim.rollout._worker import (
     Act,
     Begin,
@@ -56,6 +57,9 @@ class RolloutOptions:
         max_steps: step limit override (default per suite: 220/280/300/520).
         reset: ``"soft"`` or ``"hard"`` simulator resets, forwarded to the env builder
             (``make_env(..., hard_reset=...)``); None: the builder's default.
+        mesh_detail: ``"full"`` or a face budget per visual mesh, forwarded to the env builder
+            (``make_env(..., mesh_detail=...)``); None: the builder's default (full detail). Recorded in every
+            episode's result; evaluate at the detail the training frames were rendered at.
         video_episodes: record the first K episodes (in ``specs`` order) of each condition.
         video_dir: where the MP4s go (default ``<results_path dir>/videos``).
         video_fps: frames per second of the videos.
@@ -74,6 +78,11 @@ class RolloutOptions:
             what the parent registered at run time, e.g. a ``sim.envs.register_suite`` suite: register it here).
         train_init_states: ``(suite, task_id, init_state)`` of the training demos; None: not checked.
         on_train_overlap: ``"raise"`` (default) or ``"warn"`` when a spec starts from a training init state.
+        policy_threads: torch's intra-op threads in this (the scheduling) process while the episodes run, restored
+            afterwards. The policy's batches are as small as the worker count, and a parent thread pool competes
+            with the env workers for the cores (on 2 cores with 2 workers torch's default of 2 threads made the
+            same episodes ~1.14x slower: ``benchmarks/eval_overhead.py``). None (default): the cores the workers
+            leave free, ``max(1, os.cpu_count() - num_workers)``; 0: leave torch's setting as it is.
 
     Raises:
         ValueError: a field out of range (the message names it and its value).
@@ -85,6 +94,7 @@ class RolloutOptions:
     action_horizon: int = DEFAULT_ACTION_HORIZON
     max_steps: int | None = None
     reset: str | None = None
+    mesh_detail: int | str | None = None
     video_episodes: int = 0
     video_dir: str | os.PathLike | None = None
     video_fps: int = 20
@@ -98,6 +108,7 @@ class RolloutOptions:
     worker_init: Callable[[], Any] | None = None
     train_init_states: Iterable[tuple[str, int, int]] | None = None
     on_train_overlap: str = "raise"
+    policy_threads: int | None = None
 
     def __post_init__(self) -> None:
         _int_at_least("num_workers", self.num_workers, 1)
@@ -108,6 +119,8 @@ class RolloutOptions:
         _int_at_least("retry_crashes", self.retry_crashes, 0)
         if self.max_steps is not None:
             _int_at_least("max_steps", self.max_steps, 1)
+        if self.policy_threads is not None:
+            _int_at_least("policy_threads", self.policy_threads, 0)
         if self.batch_wait_s is not None and not self.batch_wait_s >= 0:
             raise ValueError(f"batch_wait_s: expected None or a number >= 0, got {self.batch_wait_s!r}")
         if not self.worker_timeout_s > 0:
@@ -121,6 +134,17 @@ class RolloutOptions:
         if self.video_episodes and self.video_dir is None and self.results_path is None:
             raise ValueError("video_dir: required when video_episodes > 0 and results_path is None")
         reset_env_kwargs(self.reset)  # raises on a bad value
+        if self.mesh_detail is not None:
+            from lightning_vrob.sim._lod import parse_mesh_detail
+
+            parse_mesh_detail(self.mesh_detail)  # raises on a bad value
+
+    @property
+    def parent_threads(self) -> int:
+        """torch threads of the scheduling process during a run (0: unchanged)."""
+        if self.policy_threads is not None:
+            return self.policy_threads
+        return max(1, (os.cpu_count() or 1) - self.num_workers)
 
     @property
     def start_method(self) -> str:
@@ -135,6 +159,7 @@ class RolloutOptions:
             "action_horizon": self.action_horizon,
             "max_steps": self.max_steps,
             "reset": self.reset,
+            "mesh_detail": self.mesh_detail,
         }
 
 
@@ -149,6 +174,9 @@ class RolloutStats:
         policy_seconds: time inside the policy.
         policy_errors: episodes failed by a policy error (an exception, a bad shape, a NaN/inf chunk).
         sim_seconds: time the workers spent in physics + rendering (sum over workers).
+        build_seconds, reset_seconds, physics_seconds, render_seconds: the workers' time (sum over workers, finished
+            episodes) in env builds, resets (init state, shift, wait steps), control steps and frames; the rest of
+            ``num_workers * wall_s`` is waiting (for the policy, the scheduler), process start-up and video encoding.
         restarts: worker restarts after errors, crashes or timeouts.
         retries: episodes started again after their worker died.
         wall_s: wall time of the call.
@@ -160,6 +188,10 @@ class RolloutStats:
     policy_seconds: float = 0.0
     policy_errors: int = 0
     sim_seconds: float = 0.0
+    build_seconds: float = 0.0
+    reset_seconds: float = 0.0
+    physics_seconds: float = 0.0
+    render_seconds: float = 0.0
     restarts: int = 0
     retries: int = 0
     wall_s: float = 0.0
@@ -209,9 +241,16 @@ class RolloutScheduler:
         self._on_result = on_result
         self._log = JsonlLog(opt.results_path)
         done: dict[str, EpisodeResult] = {}
+        self._detail = mesh_detail_tag(opt.mesh_detail)
         if opt.results_path is not None:
             for r in load_results(opt.results_path):
                 done[r.key] = r  # the last line per key wins
+            other = sorted({r.mesh_detail for r in done.values()} - {self._detail})
+            if other:
+                raise ValueError(
+                    f"results_path: {str(opt.results_path)!r} holds episodes rendered at mesh detail {other}, this "
+                    f"run renders at {self._detail!r}; results of two details are never merged: use another file"
+                )
             if opt.retry_errors:
                 done = {k: r for k, r in done.items() if not r.error}
         self._results: dict[str, EpisodeResult] = dict(done)
@@ -229,7 +268,8 @@ class RolloutScheduler:
 
                 self._bar = tqdm(total=len(todo), desc="rollouts", unit="ep")
             try:
-                self._schedule(todo)
+                with _torch_threads(opt.parent_threads):
+                    self._schedule(todo)
             finally:
                 if self._bar is not None:
                     self._bar.close()
@@ -320,7 +360,7 @@ class RolloutScheduler:
             self._finish(
                 EpisodeResult.failed(
                     spec, why, steps=w.steps, wall_s=time.perf_counter() - w.started, worker=w.index,
-                    attempts=self._attempts.get(w.spec_index, 1),
+                    attempts=self._attempts.get(w.spec_index, 1), mesh_detail=self._detail,
                 )
             )  # fmt: skip
         if restart:
@@ -405,13 +445,17 @@ class RolloutScheduler:
             w.state, w.instruction, w.steps, w.since = State.WAITING, msg.instruction, msg.steps, time.perf_counter()
         elif isinstance(msg, Finished):
             self._stats.sim_seconds += msg.sim_seconds
+            for part, seconds in (msg.timing or {}).items():
+                name = f"{part}_seconds"
+                if hasattr(self._stats, name):
+                    setattr(self._stats, name, getattr(self._stats, name) + seconds)
             spec = w.spec
             self._finish(
                 EpisodeResult(
                     spec.suite, spec.task_id, spec.init_state, spec.condition, spec.seed, spec.severity,
                     success=msg.success, steps=msg.steps, wall_s=float(msg.wall_s), instruction=msg.instruction,
                     video_path=msg.video_path, worker=w.index, shift=msg.shift,
-                    attempts=self._attempts.get(w.spec_index, 1),
+                    attempts=self._attempts.get(w.spec_index, 1), mesh_detail=self._detail,
                 )
             )  # fmt: skip
             w.state, w.spec, w.spec_index = State.IDLE, None, -1
@@ -423,6 +467,22 @@ class RolloutScheduler:
 
 
 # ------------------------------------------------------------------------------------------------ helpers
+@contextlib.contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    """torch's intra-op thread count set to ``n`` for the block (0: unchanged), restored after."""
+    import torch
+
+    before = torch.get_num_threads()
+    if n <= 0 or n == before:
+        yield
+        return
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _unique_specs(specs: Iterable[EpisodeSpec]) -> list[EpisodeSpec]:
     out: list[EpisodeSpec] = []
     seen: set[str] = set()
@@ -543,6 +603,7 @@ def run_episodes(
     action_horizon: int = DEFAULT_ACTION_HORIZON,
     max_steps: int | None = None,
     reset: str | None = None,
+    mesh_detail: int | str | None = None,
     video_episodes: int = 0,
     video_dir: str | os.PathLike | None = None,
     video_fps: int = 20,
@@ -558,6 +619,7 @@ def run_episodes(
     worker_init: Callable[[], Any] | None = None,
     train_init_states: Iterable[tuple[str, int, int]] | None = None,
     on_train_overlap: str = "raise",
+    policy_threads: int | None = None,
 ) -> list[EpisodeResult]:
     """Run episodes in subprocess workers with batched policy calls (see :mod:`lightning_vrob.sim.rollout`).
 
@@ -581,10 +643,10 @@ def run_episodes(
     """
     options = RolloutOptions(
         num_workers=num_workers, results_path=results_path, image_size=image_size, action_horizon=action_horizon,
-        max_steps=max_steps, reset=reset, video_episodes=video_episodes, video_dir=video_dir, video_fps=video_fps,
+        max_steps=max_steps, reset=reset, mesh_detail=mesh_detail, video_episodes=video_episodes, video_dir=video_dir, video_fps=video_fps,
         device=device, worker_timeout_s=worker_timeout_s, batch_wait_s=batch_wait_s, retry_errors=retry_errors,
         retry_crashes=retry_crashes, show_progress=show_progress, context=context, worker_init=worker_init,
-        train_init_states=train_init_states, on_train_overlap=on_train_overlap,
+        train_init_states=train_init_states, on_train_overlap=on_train_overlap, policy_threads=policy_threads,
     )  # fmt: skip
     return RolloutScheduler(policy, options).run(specs, on_result=on_result, stats=stats)
 
