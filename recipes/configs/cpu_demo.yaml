@@ -12,6 +12,7 @@ data:
   tasks: [0, 1, 2, 3]
   episodes_per_task: 24
   frame_size: 128
+  mesh_detail: 1000  # visual meshes at ~1000 faces each: frames 2.8-5.4x cheaper, same physics; rollouts follow
   batch_size: 32
   num_workers: 0
   val_fraction: 0.05
