@@ -397,3 +397,29 @@ def test_policy_output_checks():
     for bad in (np.zeros((2, 8, 6)), np.zeros((3, 8, 7)), np.full((2, 8, 7), np.nan)):
         with pytest.raises(ValueError, match="predict_action_chunk"):
             _call_policy(_ConstPolicy(bad), views, ["a", "b"], torch.zeros(2, 8), 2)
+
+
+@pytest.mark.sim
+def test_workers_that_cannot_start_stop_the_run_at_once(tmp_path):
+    # a user's script calling run_episodes at module level (no __main__ guard): every worker re-imports the script
+    # and dies before its first reset; the run stops at once saying why, instead of retrying and failing each episode
+    import subprocess
+    import sys
+
+    pytest.importorskip("libero.libero.envs")
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "import torch\n"
+        "from lightning_vrob.sim.rollout import EpisodeSpec, run_episodes\n"
+        "class Zero:\n"
+        "    def predict_action_chunk(self, views, instruction, proprio=None):\n"
+        "        return torch.zeros(len(instruction), 8, 7)\n"
+        "specs = [EpisodeSpec('libero_spatial', 0, i) for i in (30, 31, 32, 33)]\n"
+        "run_episodes(Zero(), specs, num_workers=2)\n"
+    )
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert proc.returncode != 0
+    assert "before any worker of this run finished its first reset" in proc.stderr
+    assert 'if __name__ == "__main__":' in proc.stderr and "proper idiom" in proc.stderr  # Python's own error too
+    assert time.perf_counter() - t0 < 120

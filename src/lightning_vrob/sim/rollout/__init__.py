@@ -28,8 +28,10 @@
   every episode exactly like a fresh one, so a deterministic policy gives the same results for any
   ``num_workers`` (randomness inside the policy is the policy's business);
 - workers start from a ``forkserver`` that has imported the simulator stack once (a restart takes ~0.1 s plus
-  the env build); with ``context="spawn"`` a script that calls :func:`run_episodes` needs the usual
-  ``if __name__ == "__main__":`` guard. Workers do not see what the parent did at run time (a suite added with
+  the env build). Both ``forkserver`` and ``spawn`` import the main module again in every worker, so a script
+  that calls :func:`run_episodes` (or trains with ``ClosedLoopEvalCallback``) needs the usual
+  ``if __name__ == "__main__":`` guard; without it every worker dies before its first reset and the run stops at
+  once with a message saying so (Python's own error is on stderr). Workers do not see what the parent did at run time (a suite added with
   ``sim.envs.register_suite``): pass a picklable ``worker_init`` that does it.
 
 What gymnasium provides and what is written here: the per-worker env is a plain ``gymnasium.Env``

@@ -283,6 +283,7 @@ class RolloutScheduler:
         self._device = _policy_device(self.policy, opt.device)
         self._set_ctx = getattr(self.policy, "set_rollout_context", None)
         self._ema_policy_s: float | None = None
+        self._any_ready = False  # a worker of this run has finished a reset (see _crash)
         order = _order_for_reuse([self._specs[i] for i in todo])
         self._queue: deque[int] = deque(todo[j] for j in order)
         self._pool = Pool(min(opt.num_workers, len(todo)), opt.env_kwargs, opt.video_fps, opt.start_method,
@@ -371,7 +372,20 @@ class RolloutScheduler:
         self._start(w)
 
     def _crash(self, w: Worker, why: str) -> None:
-        """``w`` died or is unreachable: start its episode again (up to ``retry_crashes`` times), else fail it."""
+        """``w`` died or is unreachable: start its episode again (up to ``retry_crashes`` times), else fail it.
+
+        Raises:
+            RuntimeError: no worker of this run has finished a reset yet: the workers cannot start at all (a retry
+                would die the same way for every episode), e.g. a script that calls ``run_episodes`` at module level.
+        """
+        if not self._any_ready:
+            raise RuntimeError(
+                f"{why}, before any worker of this run finished its first reset: the env workers cannot start. Their "
+                "own error is printed above (stderr). A common cause: the script calls run_episodes (or trains with "
+                "ClosedLoopEvalCallback) at module level; workers start with "
+                f"{self.options.start_method!r}, which imports the main module again in each worker, so the call "
+                "must sit under `if __name__ == \"__main__\":` (Python: 'not using the proper idiom in the main module')"
+            )
         attempt = self._attempts.get(w.spec_index, 1)
         if w.spec is not None and attempt <= self.options.retry_crashes:
             self._attempts[w.spec_index] = attempt + 1
@@ -441,6 +455,7 @@ class RolloutScheduler:
                 )  # fmt: skip
 
     def _on_message(self, w: Worker, msg: Any) -> None:
+        self._any_ready = self._any_ready or isinstance(msg, (Observed, Finished))
         if isinstance(msg, Observed):
             w.state, w.instruction, w.steps, w.since = State.WAITING, msg.instruction, msg.steps, time.perf_counter()
         elif isinstance(msg, Finished):
