@@ -38,14 +38,16 @@ __all__ = ["patch_controller_update", "single_forward_step"]
 _KEY = "_vrob_forward_state"  # attribute on the MjSim: the state the last wrapped forward ran on
 
 
-def _state(data: Any) -> tuple[np.ndarray, ...]:
+def _state(data: Any) -> bytes:
     d = getattr(data, "_data", data)
-    return (d.qpos.copy(), d.qvel.copy(), d.mocap_pos.copy(), d.mocap_quat.copy())
+    return b"".join(a.tobytes() for a in (d.qpos, d.qvel, d.mocap_pos, d.mocap_quat))
 
 
-def _same_state(data: Any, recorded: tuple[np.ndarray, ...]) -> bool:
-    d = getattr(data, "_data", data)
-    return all(np.array_equal(a, b) for a, b in zip((d.qpos, d.qvel, d.mocap_pos, d.mocap_quat), recorded, strict=True))
+def _same_state(data: Any, recorded: bytes) -> bool:
+    # byte equality is stricter than np.array_equal (-0.0 vs 0.0, NaN payloads differ): a false "changed" only takes
+    # the full path, never skips a needed forward; and it is ~10x cheaper than four array_equal calls (it ran 50 times
+    # per control step: 9 % of a step's time in a profile)
+    return _state(data) == recorded
 
 
 def patch_controller_update() -> None:
