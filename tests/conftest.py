@@ -11,7 +11,7 @@ import pytest  # noqa: E402
 import torch  # noqa: E402
 
 # One intra-op thread: on 2 shared cores (simulator workers, DataLoader workers) more threads were measured
-# to slow torch 3-8x (MEASURED.md); one thread also keeps timings and float reductions repeatable.
+# to slow torch 3-8x (measured on 2-core machines); one thread also keeps timings and float reductions repeatable.
 torch.set_num_threads(1)
 
 

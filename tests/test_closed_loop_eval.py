@@ -172,7 +172,7 @@ def test_one_view_policy_collapse_index(tmp_path, use_views, index, name):
 
 
 def test_all_design_metric_names_logged_to_csv(tmp_path):
-    """A short Trainer run with the probe and the closed-loop callback logs every DESIGN.md metric to CSV."""
+    """A short Trainer run with the probe and the closed-loop callback logs every public metric (README glossary) to CSV."""
     data = PooledViewData()
     probe = ViewRelianceProbe(data, draws=1, per_draw=8, batch_size=8)
     cb = _cb(tmp_path, conditions=ALL_CONDITIONS, video_episodes=1)

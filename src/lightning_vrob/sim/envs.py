@@ -9,7 +9,7 @@ The adapter hides what every evaluation and data-generation loop otherwise repea
   upright (``[::-1, ::-1]``) exactly once; the instruction comes from the BDDL ``:language`` field;
 - cost: physics steps never render (``use_camera_obs=False``); frames are rendered only when asked for with
   :meth:`SimEnv.render`, with MSAA and reflections off; ``hard_reset=False`` makes a reset + init state
-  0.05-0.5 s instead of 2-6 s;
+  0.05-0.5 s instead of 3.5-6 s;
 - correctness: renders never return stale frames (an env freed by the GC later used to delete a newer env's
   GL framebuffer and detach its EGL context: see :mod:`lightning_vrob.sim._render`); env-shift edits of the
   model are undone before the next episode (with ``hard_reset=False`` they would otherwise leak into it); and
@@ -528,7 +528,7 @@ class SimEnv:
         return result
 
     def proprio(self, obs: Mapping[str, Any] | None = None) -> np.ndarray:
-        """ee position (3) + ee axis-angle (3) + gripper qpos (2), float32 (INTERFACES.md)."""
+        """ee position (3) + ee axis-angle (3) + gripper qpos (2), float32 (docs/INTERFACES.md)."""
         o = self._last_obs if obs is None else obs
         return np.concatenate(
             [o["robot0_eef_pos"], quat_to_axis_angle(o["robot0_eef_quat"]), o["robot0_gripper_qpos"]]
