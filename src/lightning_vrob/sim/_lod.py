@@ -61,7 +61,7 @@ __all__ = [
 MIN_FACE_BUDGET = 16
 """Smallest face budget accepted (below it meshes lose their shape entirely)."""
 
-_ALGO_VERSION = "fqms-replay-v4"  # part of the cache key: bump when the reduction changes
+_ALGO_VERSION = "fqms-replay-v5"  # part of the cache key: bump when the reduction changes
 
 
 def parse_mesh_detail(value: Any, name: str = "mesh_detail") -> int | None:
@@ -177,15 +177,12 @@ def _simplify(verts: np.ndarray, faces: np.ndarray, budget: int) -> dict[str, np
     kept_live = np.flatnonzero(_proper(mapped))
     kept, mapped = live[kept_live], mapped[kept_live]
     n_out = int(mapping.max()) + 1
-    # each output vertex is stored in the slot of the first corner vertex of one welded member:
+    # each output vertex goes into the slot of the first corner vertex of one welded vertex merged into it (which one
+    # does not matter: the slot gets the output position, and the faces keep their own normals and texcoords)
     first = np.empty(len(uniq), dtype=np.int64)
     first[inv[::-1]] = np.arange(len(inv))[::-1]
-    # the member nearest the survivor's position (its texture coordinates and normals describe that spot)
-    dist = np.linalg.norm(pts[mapping] - points, axis=1)
-    order = np.lexsort((dist, mapping))
-    lead = np.r_[True, mapping[order][1:] != mapping[order][:-1]]
     members = np.zeros(n_out, dtype=np.int64)
-    members[mapping[order][lead]] = order[lead]
+    members[mapping[::-1]] = np.arange(len(mapping))[::-1]
     used = np.unique(mapped)
     slot_of = np.full(n_out, -1, dtype=np.int64)
     slot_of[used] = first[members[used]]
