@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -146,6 +147,13 @@ class ToyDataset(Dataset):
             "actions": self.actions[i],
             "proprio": self.proprio[i],
         }
+
+
+def ignore_lightning_noise() -> None:
+    """Ignore the two warnings every tiny fit raises (few DataLoader workers; a torch pytree deprecation inside
+    Lightning), in the current warning filters."""
+    warnings.filterwarnings("ignore", ".*does not have many workers.*")
+    warnings.filterwarnings("ignore", ".*LeafSpec.*")
 
 
 def toy_loader(n: int = 16, batch_size: int = 4, image_size: int = 16, seed: int = 0, **kw: Any) -> DataLoader:

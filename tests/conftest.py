@@ -31,3 +31,15 @@ def make_batch(b: int = 4, size: int = 32, t: int = 8, a: int = 7, p: int = 8, s
 @pytest.fixture
 def batch() -> dict:
     return make_batch()
+
+
+@pytest.fixture
+def quiet_lightning():
+    """The test runs with :func:`_toy.ignore_lightning_noise`'s filters (restored after)."""
+    import warnings
+
+    from _toy import ignore_lightning_noise
+
+    with warnings.catch_warnings():
+        ignore_lightning_noise()
+        yield

@@ -8,7 +8,6 @@ import importlib.util
 import re
 import sys
 import tomllib
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -30,12 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PRESETS = sorted((ROOT / "recipes" / "configs").glob("*.yaml"))
 
 
-@pytest.fixture(autouse=True)
-def _quiet() -> Any:
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", ".*does not have many workers.*")
-        warnings.filterwarnings("ignore", ".*LeafSpec.*")
-        yield
+pytestmark = pytest.mark.usefixtures("quiet_lightning")
 
 
 def _main(script: str):

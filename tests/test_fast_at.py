@@ -23,6 +23,7 @@ from _toy import (  # noqa: E402
     Replay,
     ToyDataset,
     ToyPolicy,
+    ignore_lightning_noise,
     max_grad_diff,
     toy_loader,
     trainer_kwargs,
@@ -36,12 +37,7 @@ EPS = 8 / 255
 N = 16  # dataset size; batch size 4 -> 4 micro-batches per epoch
 
 
-@pytest.fixture(autouse=True)
-def _quiet() -> Any:
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", ".*does not have many workers.*")
-        warnings.filterwarnings("ignore", ".*LeafSpec.*")
-        yield
+pytestmark = pytest.mark.usefixtures("quiet_lightning")
 
 
 def fit(
@@ -361,8 +357,7 @@ def test_guard_logs_and_warns(tmp_path: Path) -> None:
     quiet = FastATCallback(eps=EPS, ramp_steps=0, guard_every_n_steps=1, guard_steps=5, guard_ratio=0.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error", UserWarning)
-        warnings.filterwarnings("ignore", ".*does not have many workers.*")
-        warnings.filterwarnings("ignore", ".*LeafSpec.*")
+        ignore_lightning_noise()
         fit([quiet], max_steps=2)
 
 

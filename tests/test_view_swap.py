@@ -35,12 +35,7 @@ from lightning_vrob.callbacks.view_swap import ViewSwapCallback, at_plus_swap  #
 EPS = 8 / 255
 
 
-@pytest.fixture(autouse=True)
-def _quiet() -> Any:
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", ".*does not have many workers.*")
-        warnings.filterwarnings("ignore", ".*LeafSpec.*")
-        yield
+pytestmark = pytest.mark.usefixtures("quiet_lightning")
 
 
 def fit(callbacks: list, *, n: int = 16, batch_size: int = 4, **kw: Any) -> L.Trainer:
