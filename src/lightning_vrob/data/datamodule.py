@@ -337,6 +337,15 @@ class MultiViewDataModule(LightningDataModule):
         return frozenset(s for s in starts if s is not None)
 
     @property
+    def train_instructions(self) -> frozenset[str]:
+        """The training episodes' instructions (after setup). The closed-loop evaluation picks the LIBERO instruction
+        convention they follow and checks every evaluated task's instruction against them
+        (:mod:`lightning_vrob.sim.instructions`)."""
+        self._require_setup("train_instructions")
+        assert self.train_dataset is not None
+        return frozenset(ep.instruction for ep in self.train_dataset.episodes)
+
+    @property
     def render_details(self) -> frozenset[str]:
         """The mesh details the training frames were rendered at (after setup): ``{"full"}`` for data made
         elsewhere, ``{"faces<=N"}`` for demos generated at reduced detail. The closed-loop evaluation compares its

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import time
 from collections.abc import Mapping
@@ -75,6 +76,8 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
             default.
         mesh_detail: ``"full"`` or a face budget per visual mesh (``make_env(..., mesh_detail=...)``); None: the
             builder's default (full).
+        instruction_source: ``"bddl"`` (the env's own instruction) or ``"task_language"`` (LIBERO's
+            ``task.language`` for LIBERO suites' tasks; see :mod:`lightning_vrob.sim.instructions`).
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
@@ -86,9 +89,12 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         max_steps: int | None = None,
         reset: str | None = None,
         mesh_detail: int | str | None = None,
+        instruction_source: str = "bddl",
     ) -> None:
         from lightning_vrob._optional import require
+        from lightning_vrob.sim.instructions import check_instruction_source
 
+        self.instruction_source = check_instruction_source(instruction_source, auto=False)
         spaces = require("gymnasium.spaces", "sim", "the rollout env")
         if not is_int(action_horizon, 1):
             raise ValueError(f"action_horizon: expected an int >= 1, got {action_horizon!r}")
@@ -128,6 +134,12 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
             cur.close()
             self.sim_env = None
         self.sim_env = make_env(spec.suite, spec.task_id, image_size=self.image_size, **self._build_kwargs)
+        info = self.sim_env.info
+        if self.instruction_source != "bddl" and info.bddl_file and spec.suite.startswith("libero"):
+            from lightning_vrob.sim.instructions import task_instruction
+
+            text = task_instruction(info.name, info.instruction, self.instruction_source)
+            self.sim_env.info = dataclasses.replace(info, instruction=text)  # reset() starts from info.instruction
         self._env_key = (spec.suite, spec.task_id)
         self.timing["build"] += time.perf_counter() - t0
         return self.sim_env

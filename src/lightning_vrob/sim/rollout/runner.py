@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import contextlib
 import math
-import multiprocessing as mp
 import os
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import wait
 from pathlib import Path
@@ -16,7 +15,6 @@ from typing import Any
 
 import numpy as np
 
-from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import is_view_intervention
 from lightning_vrob.sim._lod import mesh_detail_tag
 from lightning_vrob.sim.rollout._worker import (
@@ -29,7 +27,8 @@ from lightning_vrob.sim.rollout._worker import (
     State,
     Worker,
 )
-from lightning_vrob.sim.rollout.env import DEFAULT_ACTION_HORIZON, reset_env_kwargs
+from lightning_vrob.sim.rollout.env import DEFAULT_ACTION_HORIZON
+from lightning_vrob.sim.rollout.options import RolloutOptions
 from lightning_vrob.sim.rollout.records import (
     EpisodeResult,
     EpisodeSpec,
@@ -38,129 +37,6 @@ from lightning_vrob.sim.rollout.records import (
     check_train_overlap,
     load_results,
 )
-
-
-def _int_at_least(name: str, v: Any, lo: int) -> None:
-    if not is_int(v, lo):
-        raise ValueError(f"{name}: expected an int >= {lo}, got {v!r}")
-
-
-@dataclass(frozen=True)
-class RolloutOptions:
-    """How :class:`RolloutScheduler` runs episodes (validated once, at construction).
-
-    Attributes:
-        num_workers: env processes (one env each).
-        results_path: JSONL file of results; episodes already in it are skipped and returned as they are.
-        image_size: frame size the policy sees.
-        action_horizon: actions executed open-loop per policy call (the first ones of each chunk).
-        max_steps: step limit override (default per suite: 220/280/300/520).
-        reset: ``"soft"`` or ``"hard"`` simulator resets, forwarded to the env builder
-            (``make_env(..., hard_reset=...)``); None: the builder's default.
-        mesh_detail: ``"full"`` or a face budget per visual mesh, forwarded to the env builder
-            (``make_env(..., mesh_detail=...)``); None: the builder's default (full detail). Recorded in every
-            episode's result; evaluate at the detail the training frames were rendered at.
-        video_episodes: record the first K episodes (in ``specs`` order) of each condition.
-        video_dir: where the MP4s go (default ``<results_path dir>/videos``).
-        video_fps: frames per second of the videos.
-        device: device for the policy's inputs (default: the policy's parameters' device, else CPU).
-        worker_timeout_s: a worker silent this long on one command is killed; its episode fails (no retry).
-        batch_wait_s: longest a worker waiting for actions waits for other workers to join its policy batch;
-            None adapts it to the measured duration of one policy call (0 never waits, ``inf`` always batches
-            every worker that is not resetting).
-        retry_errors: on a rerun, run again the episodes recorded with an ``error`` instead of returning their
-            failed result; the new result is appended (the last line per key wins).
-        retry_crashes: times an episode whose worker died is started again before it is recorded as failed.
-        show_progress: tqdm bar with the running success rate.
-        context: multiprocessing start method: None picks ``forkserver`` (with the simulator modules preloaded)
-            where available, else ``spawn``. ``fork`` is refused: a forked GL/OpenMP state is not safe.
-        worker_init: a picklable callable run once in every worker before its env is built (workers do not see
-            what the parent registered at run time, e.g. a ``sim.envs.register_suite`` suite: register it here).
-        train_init_states: ``(suite, task_id, init_state)`` of the training demos; None: not checked.
-        on_train_overlap: ``"raise"`` (default) or ``"warn"`` when a spec starts from a training init state.
-        policy_threads: torch's intra-op threads in this (the scheduling) process while the episodes run, restored
-            afterwards. The policy's batches are as small as the worker count, and a parent thread pool competes
-            with the env workers for the cores (on 2 cores with 2 workers torch's default of 2 threads made the
-            same episodes ~1.14x slower: ``benchmarks/eval_overhead.py``). None (default): the cores the workers
-            leave free, ``max(1, os.cpu_count() - num_workers)``; 0: leave torch's setting as it is.
-
-    Raises:
-        ValueError: a field out of range (the message names it and its value).
-    """
-
-    num_workers: int = 2
-    results_path: str | os.PathLike | None = None
-    image_size: int = 128
-    action_horizon: int = DEFAULT_ACTION_HORIZON
-    max_steps: int | None = None
-    reset: str | None = None
-    mesh_detail: int | str | None = None
-    video_episodes: int = 0
-    video_dir: str | os.PathLike | None = None
-    video_fps: int = 20
-    device: Any = None
-    worker_timeout_s: float = 900.0
-    batch_wait_s: float | None = None
-    retry_errors: bool = False
-    retry_crashes: int = 1
-    show_progress: bool = False
-    context: str | None = None
-    worker_init: Callable[[], Any] | None = None
-    train_init_states: Iterable[tuple[str, int, int]] | None = None
-    on_train_overlap: str = "raise"
-    policy_threads: int | None = None
-
-    def __post_init__(self) -> None:
-        _int_at_least("num_workers", self.num_workers, 1)
-        _int_at_least("action_horizon", self.action_horizon, 1)
-        _int_at_least("video_episodes", self.video_episodes, 0)
-        _int_at_least("image_size", self.image_size, 8)
-        _int_at_least("video_fps", self.video_fps, 1)
-        _int_at_least("retry_crashes", self.retry_crashes, 0)
-        if self.max_steps is not None:
-            _int_at_least("max_steps", self.max_steps, 1)
-        if self.policy_threads is not None:
-            _int_at_least("policy_threads", self.policy_threads, 0)
-        if self.batch_wait_s is not None and not self.batch_wait_s >= 0:
-            raise ValueError(f"batch_wait_s: expected None or a number >= 0, got {self.batch_wait_s!r}")
-        if not self.worker_timeout_s > 0:
-            raise ValueError(f"worker_timeout_s: expected > 0, got {self.worker_timeout_s!r}")
-        if self.context not in (None, "forkserver", "spawn"):
-            raise ValueError(f"context: expected None, 'forkserver' or 'spawn', got {self.context!r}")
-        if self.worker_init is not None and not callable(self.worker_init):
-            raise ValueError(f"worker_init: expected None or a callable, got {type(self.worker_init).__name__}")
-        if self.on_train_overlap not in ("raise", "warn"):
-            raise ValueError(f"on_train_overlap: expected 'raise' or 'warn', got {self.on_train_overlap!r}")
-        if self.video_episodes and self.video_dir is None and self.results_path is None:
-            raise ValueError("video_dir: required when video_episodes > 0 and results_path is None")
-        reset_env_kwargs(self.reset)  # raises on a bad value
-        if self.mesh_detail is not None:
-            from lightning_vrob.sim._lod import parse_mesh_detail
-
-            parse_mesh_detail(self.mesh_detail)  # raises on a bad value
-
-    @property
-    def parent_threads(self) -> int:
-        """torch threads of the scheduling process during a run (0: unchanged)."""
-        if self.policy_threads is not None:
-            return self.policy_threads
-        return max(1, (os.cpu_count() or 1) - self.num_workers)
-
-    @property
-    def start_method(self) -> str:
-        if self.context is not None:
-            return self.context
-        return "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-
-    @property
-    def env_kwargs(self) -> dict[str, Any]:
-        return {
-            "image_size": self.image_size,
-            "action_horizon": self.action_horizon,
-            "max_steps": self.max_steps,
-            "reset": self.reset,
-            "mesh_detail": self.mesh_detail,
-        }
 
 
 @dataclass
@@ -237,6 +113,7 @@ class RolloutScheduler:
         opt = self.options
         self._specs = _unique_specs(specs)
         check_train_overlap(self._specs, opt.train_init_states, opt.on_train_overlap)
+        self._env_kwargs = {**opt.env_kwargs, "instruction_source": opt.check_instructions(self._specs)}
         self._stats = stats if stats is not None else RolloutStats()
         self._on_result = on_result
         self._log = JsonlLog(opt.results_path)
@@ -286,7 +163,7 @@ class RolloutScheduler:
         self._any_ready = False  # a worker of this run has finished a reset (see _crash)
         order = _order_for_reuse([self._specs[i] for i in todo])
         self._queue: deque[int] = deque(todo[j] for j in order)
-        self._pool = Pool(min(opt.num_workers, len(todo)), opt.env_kwargs, opt.video_fps, opt.start_method,
+        self._pool = Pool(min(opt.num_workers, len(todo)), self._env_kwargs, opt.video_fps, opt.start_method,
                           opt.worker_init)  # fmt: skip
         try:
             for w in self._pool.workers:
@@ -635,6 +512,9 @@ def run_episodes(
     train_init_states: Iterable[tuple[str, int, int]] | None = None,
     on_train_overlap: str = "raise",
     policy_threads: int | None = None,
+    instruction_source: str = "auto",
+    train_instructions: Collection[str] | None = None,
+    on_instruction_mismatch: str = "raise",
 ) -> list[EpisodeResult]:
     """Run episodes in subprocess workers with batched policy calls (see :mod:`lightning_vrob.sim.rollout`).
 
@@ -653,7 +533,8 @@ def run_episodes(
         exception, a repeated worker death or a timeout stopped carry the reason in ``error``.
 
     Raises:
-        ValueError: an option out of range, or an evaluated episode starts from a training init state.
+        ValueError: an option out of range, an evaluated episode starts from a training init state, or an evaluated
+            task's instruction is not among ``train_instructions``.
         TypeError: ``policy`` lacks ``predict_action_chunk`` or a spec is not an :class:`EpisodeSpec`.
     """
     options = RolloutOptions(
@@ -662,6 +543,8 @@ def run_episodes(
         device=device, worker_timeout_s=worker_timeout_s, batch_wait_s=batch_wait_s, retry_errors=retry_errors,
         retry_crashes=retry_crashes, show_progress=show_progress, context=context, worker_init=worker_init,
         train_init_states=train_init_states, on_train_overlap=on_train_overlap, policy_threads=policy_threads,
+        instruction_source=instruction_source, train_instructions=train_instructions,
+        on_instruction_mismatch=on_instruction_mismatch,
     )  # fmt: skip
     return RolloutScheduler(policy, options).run(specs, on_result=on_result, stats=stats)
 
