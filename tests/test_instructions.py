@@ -34,7 +34,10 @@ def test_task_language_follows_libero_rule_and_drops_liberoplus_parameters() -> 
     name = TASKS[0][0]
     for suffix in ("_view_0_0_100_2_352_initstate_0", "_view_0_0_100_0_0_initstate_0_noise_14", "_add_3",
                    "_level2_sample1", "_table_4", "_light_7"):  # fmt: skip
-        assert libero_task_language(name + suffix) == "pick up the black bowl between the plate and the ramekin and place it on the plate"
+        assert (
+            libero_task_language(name + suffix)
+            == "pick up the black bowl between the plate and the ramekin and place it on the plate"
+        )
     # a language variant keeps its paraphrase under both conventions, as upstream's benchmark gives it
     assert task_instruction(name + "_language_3", "Grasp the dark bowl", "task_language") == "grasp the dark bowl"
     with pytest.raises(ValueError, match="task_name"):
@@ -62,7 +65,8 @@ def test_task_language_equals_libero_own_for_every_task() -> None:
 
 
 def _lerobot_with_instructions(root: Path, instructions: list[str]) -> Path:
-    from lightning_vrob.data.synthetic.lerobot import task_instruction as toy, write_synthetic_lerobot_v3
+    from lightning_vrob.data.synthetic.lerobot import task_instruction as toy
+    from lightning_vrob.data.synthetic.lerobot import write_synthetic_lerobot_v3
 
     out = write_synthetic_lerobot_v3(root, num_episodes=2, length=10, image_size=8, num_tasks=len(instructions),
                                      codebase_version="v2.1", use_videos=False)  # fmt: skip

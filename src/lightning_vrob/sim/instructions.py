@@ -41,7 +41,7 @@ INSTRUCTION_SOURCES: tuple[str, ...] = ("bddl", "task_language")
 
 _PLUS_PARAMS = re.compile(
     r"(?:_view_-?\d+_-?\d+_-?\d+_-?\d+_-?\d+_initstate_\d+(?:_noise_\d+)?"
-    r"|_language_\d+|_light_\d+|_(?:table|tb)_\d+|_add_\d+|_level\d+_sample\d+)"
+    r"|_language_\d+|_light_\d+|_(?:table|tb)_\d+|_add_\d+|(?:_moved)?_level\d+_sample\d+)"
 )
 
 
