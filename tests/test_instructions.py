@@ -100,7 +100,7 @@ def test_lerobot_dataset_picks_task_language_and_a_bddl_evaluation_is_refused(tm
     assert "instruction_check='warn'" in str(err.value) and "('libero_spatial', 0)" in str(err.value)
     with pytest.warns(UserWarning, match="never had"):
         assert len(check_instructions(evaluated, dm.train_instructions, "warn")) == 2
-    ok = {k: task_instruction(n, lang, "task_language") for k, (n, lang) in zip(evaluated, TASKS)}
+    ok = {k: task_instruction(n, lang, "task_language") for k, (n, lang) in zip(evaluated, TASKS, strict=True)}
     assert check_instructions(ok, dm.train_instructions) == []
 
     # the runner's options do the same before any worker starts (LIBERO's task table, no env built)
