@@ -45,13 +45,8 @@ def sequential_batch1(policy, specs, *, image_size: int, horizon: int) -> tuple[
     import torch
     from libero.libero.envs import OffScreenRenderEnv
 
-    from lightning_vrob.sim.envs import (
-        NUM_WAIT_STEPS,
-        WAIT_ACTION,
-        libero_init_states,
-        libero_task_info,
-        quat_to_axis_angle,
-    )
+    from lightning_vrob.sim._mujoco import quat_xyzw_to_axis_angle
+    from lightning_vrob.sim.envs import NUM_WAIT_STEPS, WAIT_ACTION, libero_init_states, libero_task_info
     from lightning_vrob.sim.rollout import RolloutContext
 
     t0 = time.perf_counter()
@@ -83,7 +78,7 @@ def sequential_batch1(policy, specs, *, image_size: int, horizon: int) -> tuple[
                         np.concatenate(
                             [
                                 obs["robot0_eef_pos"],
-                                quat_to_axis_angle(obs["robot0_eef_quat"]),
+                                quat_xyzw_to_axis_angle(obs["robot0_eef_quat"]),
                                 obs["robot0_gripper_qpos"],
                             ]
                         )[None]

@@ -2,7 +2,17 @@ import pytest
 import torch
 from tests.conftest import make_batch
 
-from lightning_vrob.batch import BatchContractError, replace_views, validate_batch
+from lightning_vrob.batch import (
+    VIEW_NAMES,
+    BatchContractError,
+    batch_to_device,
+    concat_batches,
+    replace_views,
+    slice_batch,
+    validate_batch,
+    validate_instruction,
+    validate_views,
+)
 
 
 def test_valid_batch_returns_batch_size():
@@ -113,3 +123,51 @@ def test_replace_views_is_shallow():
     out = replace_views(b, new)
     assert out["actions"] is b["actions"] and out["views"]["third"].sum() == 0
     assert b["views"]["third"].sum() > 0
+
+
+def test_view_names_have_one_definition():
+    from lightning_vrob import conditions
+
+    assert VIEW_NAMES is conditions.VIEW_NAMES == ("third", "wrist")
+
+
+def test_validate_views_without_the_value_check():
+    views = make_batch(b=2)["views"]
+    views["third"] = views["third"] * 255  # out of range: only the value check sees it
+    assert validate_views(views, check_values=False) == 2
+    with pytest.raises(BatchContractError, match=r"views\['third'\]: expected values in \[0,1\]"):
+        validate_views(views)
+    views["wrist"] = views["wrist"][:1]
+    with pytest.raises(BatchContractError, match=r"views\['wrist'\]: expected batch size 2, got 1"):
+        validate_views(views, check_values=False)
+
+
+def test_validate_instruction():
+    validate_instruction(("a", "b"), 2)
+    with pytest.raises(BatchContractError, match=r"instruction: expected 2 strings \(one per sample\), got 1"):
+        validate_instruction(["a"], 2)
+    with pytest.raises(BatchContractError, match="instruction: expected str entries, entry 1 is int"):
+        validate_instruction(["a", 3], 2)
+
+
+def test_slice_and_concat_batches_round_trip():
+    b = make_batch(b=5)
+    b["meta"] = "kept"
+    parts = [slice_batch(b, 0, 2), slice_batch(b, 2, 5)]
+    assert parts[1]["instruction"] == b["instruction"][2:] and parts[1]["views"]["wrist"].shape[0] == 3
+    whole = concat_batches(parts)
+    assert whole["instruction"] == b["instruction"] and whole["meta"] == "kept"
+    for v in VIEW_NAMES:
+        assert torch.equal(whole["views"][v], b["views"][v])
+    assert torch.equal(whole["actions"], b["actions"]) and torch.equal(whole["proprio"], b["proprio"])
+
+
+def test_batch_to_device_copies_and_scales_uint8_views():
+    b = make_batch(b=2)
+    b["views"]["third"] = (b["views"]["third"] * 255).to(torch.uint8)
+    b["actions"] = b["actions"].half()
+    out = batch_to_device(b, torch.device("cpu"), float32=True)
+    assert out["views"]["third"].dtype == torch.float32 and float(out["views"]["third"].max()) <= 1.0
+    assert out["views"]["wrist"] is not b["views"]["wrist"] and torch.equal(out["views"]["wrist"], b["views"]["wrist"])
+    assert out["actions"].dtype == torch.float32 and out["instruction"] == b["instruction"]
+    assert batch_to_device(b, torch.device("cpu"))["actions"].dtype == torch.float16

@@ -13,8 +13,8 @@ from lightning_vrob.recipe.build import demo_cache_dir
 def test_every_cache_follows_the_env_var(monkeypatch, tmp_path):
     monkeypatch.setenv(CACHE_ENV_VAR, str(tmp_path))
     assert cache_root() == tmp_path
-    assert tokenizer.default_cache_root() == tmp_path
-    assert mobilenet.default_cache_dir() == tmp_path
+    assert tokenizer._cache_dir_for(None) == tmp_path / tokenizer._CACHE_SUBDIR
+    assert mobilenet._cache(None) == tmp_path
     assert demo_cache_dir(DataConfig(frame_size=128), "libero_spatial") == tmp_path / "demos" / "libero_spatial_128px"
 
 

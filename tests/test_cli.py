@@ -132,9 +132,10 @@ def test_only_fit_and_validate_and_bad_values_name_the_key(tmp_path: Path, demos
     with pytest.raises(SystemExit):
         cli_main(["test", f"--data.paths={demos}"])
     assert "invalid choice: 'test'" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
+    # heads are a registry (register_head): an unknown name is refused by the module, naming the option and the
+    # registered heads (jsonargparse carries the module's error in its own)
+    with pytest.raises(ValueError, match=r"head: expected one of \['flow', 'oft'\] \(see register_head\), got 'mlp'"):
         cli_main(["fit", "--model.backbone=cnn", "--model.head=mlp", f"--data.paths={demos}"])
-    assert "head" in capsys.readouterr().err
 
 
 def test_vrob_console_script_is_declared() -> None:

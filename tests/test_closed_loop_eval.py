@@ -25,6 +25,7 @@ from _toy import NoProtocolModule, PooledLinearPolicy, PooledViewData, pooled_tr
 from lightning_vrob.callbacks.closed_loop_eval import ClosedLoopEvalCallback, build_episode_plan  # noqa: E402
 from lightning_vrob.callbacks.view_reliance import PROBE_METRICS, ViewRelianceProbe  # noqa: E402
 from lightning_vrob.conditions import SHIFT_AXES, intervention_names  # noqa: E402
+from lightning_vrob.metrics import EpisodeRecord, EvalPoint, EvalSummary  # noqa: E402
 from lightning_vrob.views import apply_intervention  # noqa: E402
 
 ALL_CONDITIONS = ("clean", *SHIFT_AXES, *intervention_names((0, 6, 8)))
@@ -165,7 +166,7 @@ def test_one_view_policy_collapse_index(tmp_path, use_views, index, name):
     m = trainer.callback_metrics
     assert float(m["val/rollout/clean/success"]) == 1.0
     assert float(m["val/view/collapse_index"]) == pytest.approx(index, abs=0.1)
-    assert cb.last["regime"] == name and float(m["val/view/regime"]) == {"wrist_dominant": 1, "third_dominant": 2}.get(
+    assert cb.last.regime == name and float(m["val/view/regime"]) == {"wrist_dominant": 1, "third_dominant": 2}.get(
         name, 0
     )
     assert float(m["val/rollout/blackout_third/libero_goal/success"]) == (1.0 if use_views == ("wrist",) else 0.0)
@@ -199,8 +200,10 @@ def test_all_design_metric_names_logged_to_csv(tmp_path):
     assert [p.name for p in evals] == ["epoch=0-step=2", "epoch=1-step=4"]
     lines = (evals[-1] / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == len(cb.plan) == len(ALL_CONDITIONS) * 2 * 2 * 3
-    summary = json.loads((evals[-1] / "summary.json").read_text())
+    text = (evals[-1] / "summary.json").read_text()
+    summary = json.loads(text)  # the file's layout (the report and recorded results read it)
     assert summary["regime"] == "wrist_dominant" and summary["rates"]["clean"] == 1.0
+    assert cb.last is not None and text == cb.last.to_json() and EvalSummary.from_json(text).to_json() == text
     # 12 clean episodes, all successful: the Wilson interval of 12/12 (scipy's binomtest)
     assert summary["n"]["clean"] == 12 and summary["intervals"]["clean"] == pytest.approx([0.7575, 1.0], abs=1e-4)
     assert float(last["val/rollout/clean/success_lo"]) == pytest.approx(0.7575, abs=1e-4)
@@ -214,7 +217,7 @@ def test_all_design_metric_names_logged_to_csv(tmp_path):
     keys = Counter(k for k, *_ in video.videos)
     assert keys == Counter({f"val/rollout/{c}/video": 2 for c in ALL_CONDITIONS})
     assert all(len(v) == 1 and Path(v[0]).is_file() and kw == {"format": ["mp4"]} for _, v, _, kw in video.videos)
-    assert [h["step"] for h in cb.history] == [2, 4]
+    assert [h.step for h in cb.history] == [2, 4]
 
 
 def test_crashed_episodes_are_left_out_of_rates_and_never_abort(tmp_path):
@@ -228,7 +231,7 @@ def test_crashed_episodes_are_left_out_of_rates_and_never_abort(tmp_path):
     # measured on the 6 completed clean episodes (task 0), all successful; the crashed ones are not failures
     assert float(m["val/rollout/clean/success"]) == 1.0 and float(m["val/rollout/clean/n"]) == 6.0
     recs = [json.loads(x) for x in (tmp_path / "cl" / "epoch=1-step=4" / "episodes.jsonl").read_text().splitlines()]
-    assert sum(r["error"] is not None for r in recs) == 18 and sum(r["crashed"] for r in recs) == 18
+    assert sum(bool(r["error"]) for r in recs) == 18 and sum(r["crashed"] for r in recs) == 18
 
 
 def test_runner_that_raises_logs_nan_never_zero(tmp_path):
@@ -263,7 +266,7 @@ def test_schedule_steps_sanity_and_checkpoint_monitor(tmp_path):
     _fit(trainer, PooledLinearPolicy(lr=0.0))
     # validations at steps 2, 4, 6, 8, 10: the first one, then the first after each multiple of 3 (3 -> 4, 6 -> 6,
     # 9 -> 10); not the sanity check
-    assert [h["step"] for h in cb.history] == [2, 4, 6, 10]
+    assert [h.step for h in cb.history] == [2, 4, 6, 10]
     assert sorted(p.name for p in (tmp_path / "cl").glob("epoch=*")) == [
         "epoch=0-step=2",
         "epoch=1-step=4",
@@ -450,7 +453,10 @@ class _LineEnv:
     max_steps, hard_reset = 20, False
 
     def __init__(self, task_id: int, image_size: int) -> None:
+        from lightning_vrob.sim import TaskInfo
+
         self.task_id, self.image_size, self.instruction = task_id, image_size, f"line {task_id}"
+        self.info = TaskInfo(LINE, task_id, f"line{task_id}", self.instruction, "", 0, 20)  # SimEnv.info
         self.x, self.steps, self.succeeded = 0.0, 0, False
 
     def reset(self, init_state: int, seed: int | None = None, shift: Any = None) -> None:
@@ -563,7 +569,7 @@ def test_train_overlap_raises_or_warns(tmp_path):
     cb = _cb(tmp_path, train_overlap="warn", plots=False)
     with pytest.warns(UserWarning, match=r"training episodes: \('libero_goal', 1, 2\)"):
         _trainer(tmp_path, [cb]).validate(PooledLinearPolicy(), datamodule=_DataWithInits(train), verbose=False)
-    assert cb.last["n"]["clean"] == 12  # evaluated anyway
+    assert cb.last.stats["clean"].completed == 12  # evaluated anyway
     held_out = _cb(tmp_path, plots=False)  # the data says nothing (None) or does not overlap: no check fails
     for inits in (None, frozenset({("libero_goal", 1, 3)})):
         _trainer(tmp_path, [held_out]).validate(PooledLinearPolicy(), datamodule=_DataWithInits(inits), verbose=False)
@@ -579,7 +585,7 @@ def test_two_instances_fit_save_and_resume(tmp_path):
     ckpt = ModelCheckpoint(dirpath=tmp_path / "ckpt", save_last=True)
     trainer = _trainer(tmp_path, [cheap, full, ckpt], epochs=2, enable_checkpointing=True)
     _fit(trainer, PooledLinearPolicy(("wrist",), lr=0.0))
-    assert [h["step"] for h in cheap.history] == [2, 4] and [h["step"] for h in full.history] == [2, 4]
+    assert [h.step for h in cheap.history] == [2, 4] and [h.step for h in full.history] == [2, 4]
     states = torch.load(tmp_path / "ckpt" / "last.ckpt", weights_only=True)["callbacks"]
     assert states[cheap.state_key]["history"][0]["rates"] == {"clean": 1.0}
     assert len(states[full.state_key]["history"][0]["rates"]) == 3
@@ -595,12 +601,8 @@ def test_two_instances_fit_save_and_resume(tmp_path):
         PooledLinearPolicy(("wrist",), lr=0.0), DataLoader(data, batch_size=8), DataLoader(data, batch_size=16),
         ckpt_path=tmp_path / "ckpt" / "last.ckpt",
     )  # fmt: skip
-    assert [h["step"] for h in cheap2.history] == [2, 4, 6, 8]  # each instance got its own state back
-    assert [h["step"] for h in full2.history] == [2, 4, 8]  # every 2nd epoch: epoch 3 (step 8)
-    # a checkpoint written before state_key held the plan loads through the legacy key
-    old = _cb(tmp_path, conditions=("clean",), plots=False)
-    assert old._legacy_state_key == "ClosedLoopEvalCallback{'conditions': ('clean',), 'suites': " \
-        "('libero_object', 'libero_goal')}"  # fmt: skip
+    assert [h.step for h in cheap2.history] == [2, 4, 6, 8]  # each instance got its own state back
+    assert [h.step for h in full2.history] == [2, 4, 8]  # every 2nd epoch: epoch 3 (step 8)
 
 
 def _interrupting(k: int) -> Any:
@@ -646,7 +648,7 @@ def test_interrupted_evaluation_resumes_in_the_same_folder(tmp_path):
     recs = [json.loads(x) for x in (folder / "episodes.jsonl").read_text().splitlines()]
     assert [r["plan_index"] for r in recs] == list(range(len(cb.plan)))  # none lost, none duplicated
     assert [json.dumps(r) for r in recs[:7]] == [json.dumps(json.loads(x)) for x in first]  # kept as written
-    assert cb.last["n"]["clean"] == 12 and cb.last["regime"] == "wrist_dominant"
+    assert cb.last.stats["clean"].completed == 12 and cb.last.regime == "wrist_dominant"
 
 
 class ImageLogger(VideoLogger):
@@ -673,3 +675,93 @@ def test_pictures_go_to_tensorboard_and_image_loggers(tmp_path):
     assert event.step == 2 and event.encoded_image_string[:4] == b"\x89PNG" and event.width > 100
     assert [(k, s) for k, _, s in img.images] == [("val/view/reliance_map", 2), ("val/rollout/curves", 2)]
     assert all(Path(p[0]).read_bytes()[:4] == b"\x89PNG" for _, p, _ in img.images)
+
+
+# ------------------------------------------------------------------------------------ names, keys, typed records
+def test_two_named_evaluators_log_distinct_keys(tmp_path):
+    """Issue 26: two evaluators in one Trainer.fit log under their names, apart (and an unnamed one as before)."""
+    cheap = _cb(tmp_path, conditions=("clean",), plots=False, name="cheap")
+    full = ClosedLoopEvalCallback(
+        ["libero_object"], [0, 1], 2, ("clean", "blackout_third", "blackout_wrist"), runner=fake_runner,
+        dirpath=tmp_path / "full", progress_bar=False, plots=False, log_per_suite=False, name="full",
+    )  # fmt: skip
+    assert cheap.metrics_prefix == "val/rollout/cheap" and full.view_prefix == "val/view/full"
+    assert cheap.state_key.endswith("'name': 'cheap'}") and cheap.state_key != full.state_key
+    trainer = _trainer(tmp_path, [cheap, full], logger=CSVLogger(tmp_path, name="csv"))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=r".*callbacks log their metrics as")  # names keep them apart
+        _fit(trainer, PooledLinearPolicy(("wrist",), lr=0.0))
+    m = trainer.callback_metrics
+    assert float(m["val/rollout/cheap/clean/n"]) == 12.0 and float(m["val/rollout/full/clean/n"]) == 4.0
+    assert float(m["val/view/full/collapse_index"]) == 1.0 and "val/view/cheap/collapse_index" not in m
+    assert not any(k.startswith(("val/rollout/clean", "val/view/collapse")) for k in m)  # no unnamed key
+    rows = list(csv.DictReader((Path(trainer.log_dir) / "metrics.csv").open()))
+    logged = {k for r in rows for k, v in r.items() if v not in ("", None)}
+    assert "val/rollout/crashed" not in logged and "val/view/collapse_index" not in logged
+    assert {"val/rollout/cheap/clean/success", "val/rollout/full/clean/success", "val/rollout/cheap/crashed",
+            "val/rollout/full/crashed", "val/rollout/cheap/clean/libero_goal/success", "val/view/full/regime",
+            "val/view/full/collapse_index_lo"} <= logged  # fmt: skip
+    assert not any(k.startswith("val/rollout/full/clean/libero") for k in logged)  # full: log_per_suite=False
+    with pytest.raises(ValueError, match=r"name: expected None or a non-empty string"):
+        ClosedLoopEvalCallback(name="/x")
+    with pytest.warns(UserWarning, match=r"2 callbacks log their metrics as 'val/rollout/\.\.\.'.*name="):
+        _trainer(tmp_path, [_cb(tmp_path, plots=False), _cb(tmp_path, plots=False, every_n_epochs=2)]).validate(
+            PooledLinearPolicy(("wrist",)), DataLoader(PooledViewData(4), batch_size=4), verbose=False
+        )
+
+
+def test_state_key_is_the_evaluation_not_the_folder(tmp_path):
+    """A resumed run whose output folder moved keeps its curve points: the key is plan, schedule and name."""
+    a = _cb(tmp_path, plots=False)
+    b = ClosedLoopEvalCallback(
+        ["libero_object", "libero_goal"], [0, 1], 3, dirpath=tmp_path / "moved", runner=fake_runner,
+        progress_bar=False, plots=False,
+    )  # fmt: skip
+    assert a.state_key == b.state_key and "dirpath" not in a.state_key
+    ckpt = ModelCheckpoint(dirpath=tmp_path / "ckpt", save_last=True)
+    _fit(_trainer(tmp_path, [a, ckpt], epochs=2, enable_checkpointing=True), PooledLinearPolicy(("wrist",), lr=0.0))
+    trainer = _trainer(tmp_path, [b], epochs=3)
+    data = PooledViewData()
+    trainer.fit(
+        PooledLinearPolicy(("wrist",), lr=0.0), DataLoader(data, batch_size=8), DataLoader(data, batch_size=16),
+        ckpt_path=tmp_path / "ckpt" / "last.ckpt",
+    )  # fmt: skip
+    assert [h.step for h in b.history] == [2, 4, 6]  # the two points of dirpath A's run, then the new one
+    assert isinstance(b.history[0], EvalPoint) and (tmp_path / "moved" / "epoch=2-step=6" / "summary.json").is_file()
+
+
+def test_old_history_entries_and_runner_results_are_read_once(tmp_path):
+    # history as older checkpoints hold it: dicts, nan written as None
+    old = {"step": 4, "epoch": 1, "rates": {"clean": 1.0, "camera": None}, "intervals": {"clean": [0.5, 1.0],
+           "camera": [None, None]}, "n": {"clean": 3, "camera": 0}, "collapse_index": None,
+           "collapse_index_interval": None, "regime": None}  # fmt: skip
+    cb = _cb(tmp_path)
+    cb.load_state_dict({"history": [old], "last_epoch": 1})
+    (h,) = cb.history
+    assert h.step == 4 and h.intervals["clean"] == (0.5, 1.0) and math.isnan(h.rates["camera"])
+    assert h.to_dict() == old and cb.state_dict()["history"] == [old]
+
+    # a runner whose dicts lack 'success' (and have no 'error'): recorded as crashed, the reason naming the field
+    def no_success(policy, specs, **kw):
+        return [{"suite": s.suite, "condition": s.condition, "steps": 3} for s in specs]
+
+    cb = _cb(tmp_path, runner=no_success, plots=False)
+    with pytest.warns(UserWarning, match=r"36 episode\(s\) crashed.*runner result of plan\[0\]: expected an episode "
+                      r"record with field\(s\) \['success'\]"):  # fmt: skip
+        _trainer(tmp_path, [cb]).validate(
+            PooledLinearPolicy(), DataLoader(PooledViewData(4), batch_size=4), verbose=False
+        )
+    recs = [
+        EpisodeRecord.from_json(x)
+        for x in (tmp_path / "cl" / "epoch=0-step=0" / "episodes.jsonl").read_text().splitlines()
+    ]
+    assert all(r.crashed and not r.success and "['success']" in r.error for r in recs) and recs[5].plan_index == 5
+    assert (recs[5].task_id, recs[5].init_state) == (cb.plan[5].task_id, cb.plan[5].init_state)  # from the plan
+
+    # specs as mappings are read as EpisodeSpec once; anything else is refused
+    spec = {"suite": "libero_object", "task_id": 0, "init_state": 3, "condition": "blackout_wrist"}
+    assert ClosedLoopEvalCallback(specs=[spec]).plan[0].init_state == 3
+    with pytest.raises(ValueError, match=r"specs\[0\]: expected the EpisodeSpec fields \['init_state'\]"):
+        ClosedLoopEvalCallback(specs=[{"suite": "libero_object", "task_id": 0}])
+    with pytest.raises(ValueError, match=r"specs\[0\]: expected an EpisodeSpec \(or a mapping of its fields\), got 3"):
+        ClosedLoopEvalCallback(specs=[3])

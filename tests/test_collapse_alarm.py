@@ -85,12 +85,6 @@ def test_alarm_swap_action_raises_swap_probability(tmp_path):
     swap2.load_state_dict(swap.state_dict())
     assert (swap2.prob, at2.prob) == (pytest.approx(0.5), pytest.approx(0.5))
     assert (swap2.schedule, at2.schedule) == (swap.schedule, at.schedule)
-    # a checkpoint from before that kept the windows in the alarm's state: re-applied at train start, by type
-    at3, swap3 = at_plus_swap(at_prob=0.75)
-    alarm3 = CollapseAlarm(patience=1, action="swap")
-    alarm3.load_state_dict({"schedules": {"ViewSwapCallback:0": [0.5, 0.5], "FastATCallback:0": [0.5, 0.0]}})
-    alarm3.on_train_start(SimpleNamespace(callbacks=[at3, swap3]), None)
-    assert (swap3.schedule, at3.schedule) == (swap.schedule, at.schedule)
 
 
 def test_raise_swap_probability_grows_upwards_when_it_fits():
@@ -185,18 +179,11 @@ def test_peers_found_by_type_subclasses_included():
     assert other_seed.schedule.window == (0.0, 0.75)
 
 
-def test_alarm_state_key_names_and_old_checkpoints(tmp_path):
+def test_alarm_state_key_and_names(tmp_path):
     a = CollapseAlarm(patience=2)
     assert len({a.state_key, CollapseAlarm(patience=3).state_key, CollapseAlarm(action="stop").state_key}) == 3
     assert CollapseAlarm(name="x").state_key != CollapseAlarm().state_key
     assert CollapseAlarm(name="x").metrics_prefix == "val/alarm/x"
-    old = (
-        "CollapseAlarm{'monitors': ('val/probe/grad_share_third', 'val/probe/blackout_share_third'), 'low': 0.2, "
-        "'high': 0.8}"
-    )
-    ckpt = {"callbacks": {old: {"count": 2, "direction": "wrist"}}}
-    a.on_load_checkpoint(None, None, ckpt)  # a checkpoint from before patience/require/action were in the key
-    assert ckpt["callbacks"][a.state_key] == {"count": 2, "direction": "wrist"}
     # two named alarms log their streaks apart
     from lightning.pytorch.loggers import CSVLogger
 

@@ -261,7 +261,7 @@ def test_attack_is_chosen_by_its_registered_name() -> None:
     # from 0, one step of alpha = eps/4; the default's random start reaches (nearly) the whole eps-ball
     assert 0 < float((rec.views[0]["third"] - clean).abs().max()) <= EPS / 4 + 1e-6
     assert float((rec_default.views[0]["third"] - clean).abs().max()) > EPS / 2
-    assert "'attack': 'test_zero_start'" in cb.state_key and "attack" not in FastATCallback().state_key
+    assert "'attack': 'test_zero_start'" in cb.state_key and "'attack': 'pgd'" in FastATCallback().state_key
     with pytest.raises(ValueError, match=r"attack: expected one of \['pgd', .*'test_zero_start'.*got 'mifgsm'"):
         FastATCallback(attack="mifgsm")
     with pytest.raises(ValueError, match="register_attack: 'pgd' is already registered by pgd"):
@@ -426,10 +426,6 @@ def test_state_key_tells_instances_apart() -> None:
     key = cb.state_key
     cb.load_state_dict({"schedule": [0.5, 0.0]})
     assert cb.state_key == key
-    # a checkpoint written before the key existed (state under the class name) still restores
-    ckpt = {"callbacks": {"FastATCallback": {"batches_seen": 9}}}
-    cb.on_load_checkpoint(None, None, ckpt)  # type: ignore[arg-type]
-    assert ckpt["callbacks"][key] == {"batches_seen": 9}
 
 
 def test_two_instances_log_apart_and_warn_when_they_would_collide() -> None:

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from lightning_vrob.heads import FlowMatchingHead, OFTHead, build_head
+from lightning_vrob.heads import FlowMatchingHead, OFTHead, build_head, get_head, register_head, registered_heads
 
 
 def test_oft_l1_loss_matches_definition():
@@ -46,7 +46,30 @@ def test_flow_times_follow_beta_and_stay_in_range():
 
 
 def test_build_head_validates_kind():
-    with pytest.raises(ValueError, match="head: expected 'oft' or 'flow', got 'diffusion'"):
+    with pytest.raises(
+        ValueError, match=r"head: expected one of \['flow', 'oft'\] \(see register_head\), got 'diffusion'"
+    ):
         build_head("diffusion", hidden_size=8)
     with pytest.raises(ValueError, match="num_inference_steps"):
         FlowMatchingHead(hidden_size=8, num_inference_steps=0)
+
+
+def test_register_head_adds_a_named_head():
+    class ScaledOFTHead(OFTHead):
+        pass
+
+    try:
+        assert register_head("test_scaled_oft")(ScaledOFTHead) is ScaledOFTHead
+        assert register_head("test_scaled_oft")(ScaledOFTHead) is ScaledOFTHead  # the same object again: a no-op
+        assert get_head("test_scaled_oft") is ScaledOFTHead and "test_scaled_oft" in registered_heads()
+        assert isinstance(build_head("test_scaled_oft", hidden_size=8, chunk_len=2), ScaledOFTHead)
+        with pytest.raises(ValueError, match="register_head: 'oft' is already registered by OFTHead"):
+            register_head("oft")(ScaledOFTHead)
+        with pytest.raises(ValueError, match="register_head: expected a non-empty name, got ''"):
+            register_head("")
+        with pytest.raises(TypeError, match="register_head: expected a class or function, got 3"):
+            register_head("three")(3)
+    finally:
+        from lightning_vrob.heads import registry
+
+        registry._HEADS._items.pop("test_scaled_oft", None)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 from dataclasses import dataclass
 
@@ -172,22 +174,100 @@ def test_summarize_evaluation_pairs_episodes_for_the_collapse_interval():
         results += [ep("clean", k, k, True), ep("blackout_third", k, k, k < 8), ep("blackout_wrist", k, k, False)]
     results.append(ep("blackout_wrist", 10, 10, False, error="worker 1 died"))  # unpaired and crashed
     out = M.summarize_evaluation(results, conditions=["clean", "blackout_third", "blackout_wrist", "camera"])
-    assert out["rates"] == {"clean": 1.0, "blackout_third": 0.8, "blackout_wrist": 0.0, "camera": pytest.approx(
+    assert isinstance(out, M.EvalSummary) and out.conditions == ["clean", "blackout_third", "blackout_wrist", "camera"]
+    assert out.rates == {"clean": 1.0, "blackout_third": 0.8, "blackout_wrist": 0.0, "camera": pytest.approx(
         float("nan"), nan_ok=True)}  # fmt: skip
-    assert out["n"] == {"clean": 10, "blackout_third": 10, "blackout_wrist": 10, "camera": 0}
-    assert out["no_completed"] == ["camera"] and out["crashed"] == 1
-    assert out["collapse_index"] == pytest.approx(0.8) and out["regime"] == "wrist_dominant"
-    lo, hi = out["collapse_index_interval"]
-    assert out["collapse_index_n"] == 10 and 0.4 <= lo < 0.8 < hi <= 1.0
+    assert {c: st.completed for c, st in out.stats.items()} == {
+        "clean": 10, "blackout_third": 10, "blackout_wrist": 10, "camera": 0}  # fmt: skip
+    assert out.no_completed == ["camera"] and out.crashed == 1 and out.suite_stats["blackout_wrist"]["s"].crashed == 1
+    assert out.collapse_index == pytest.approx(0.8) and out.regime == "wrist_dominant" and out.regime_code == 1
+    assert out.collapse_index_interval is not None
+    lo, hi = out.collapse_index_interval
+    assert out.collapse_index_n == 10 and 0.4 <= lo < 0.8 < hi <= 1.0
     assert (lo, hi) == M.collapse_index_interval(*M.paired_blackout_successes(results))
-    assert out["intervals"]["blackout_third"] == list(M.wilson_interval(8, 10))
-    assert out["shift_total_n"] == 0 and math.isnan(out["shift_total"])
+    assert out.intervals["blackout_third"] == M.wilson_interval(8, 10)
+    assert out.shift_total is not None and out.shift_total.completed == 0 and math.isnan(out.shift_total.rate)
     c, t, w = M.paired_blackout_successes(list(reversed(results)))
     assert (sum(c), sum(t), sum(w), len(c)) == (10, 8, 0, 10)  # order-independent pairing
+    # counts alone: the same stats, no interval (nothing to pair)
+    alone = M.summarize_evaluation(M.success_counts(results), conditions=out.conditions)
+    assert alone.stats == out.stats and alone.collapse_index == out.collapse_index
+    assert alone.collapse_index_interval is None and "collapse_index_interval" not in alone.to_dict()
+
+
+def test_eval_summary_json_layout_round_trip():
+    """summary.json keeps its keys (recorded results and the report read them); the summary reads back from it."""
+    results = [
+        {"suite": s, "condition": c, "task_id": t, "init_state": 0, "seed": t, "success": (t + len(c)) % 3 > 0}
+        for s in ("a", "b")
+        for c in ("clean", "camera", "blackout_third", "blackout_wrist")
+        for t in range(4)
+    ]
+    results.append({"suite": "a", "condition": "noise", "success": False, "error": "worker died"})  # fmt: skip
+    out = M.summarize_evaluation(results, conditions=["clean", "camera", "noise", "blackout_third", "blackout_wrist"])
+    out = dataclasses.replace(out, step=8, epoch=1, mesh_detail="full", seconds=2.5)
+    d = out.to_dict()
+    assert list(d) == ["step", "epoch", "rates", "intervals", "n", "suite_rates", "suite_intervals", "suite_n",
+                       "counts", "crashed", "no_completed", "shift_total", "shift_total_interval", "shift_total_n",
+                       "collapse_index", "collapse_index_interval", "collapse_index_n", "regime", "regime_code",
+                       "mesh_detail", "seconds"]  # fmt: skip
+    assert d["rates"]["noise"] is None and d["intervals"]["noise"] == [None, None] and d["no_completed"] == ["noise"]
+    assert d["counts"]["camera/b"] == {"successes": 2, "episodes": 4, "crashed": 0, "completed": 4}
+    assert d["shift_total_n"] == 8 and d["shift_total"] == 0.5 and d["regime_code"] == M.REGIME_CODES[d["regime"]]
+    text = out.to_json()
+    assert json.loads(text) == d
+    back = M.EvalSummary.from_json(text)
+    assert back.to_json() == text and back.stats == out.stats and back.suite_stats == out.suite_stats
+    assert back.point() == out.point() and back.step == 8 and back.regime == out.regime
+    point = M.EvalPoint.from_dict(out.point().to_dict())
+    assert point.n == {"clean": 8, "camera": 8, "noise": 0, "blackout_third": 8, "blackout_wrist": 8}
+    with pytest.raises(ValueError, match=r"expected the keys \['rates', 'suite_n', 'counts'\] of summary.json, missing "
+                       r"\['suite_n', 'counts'\]"):  # fmt: skip
+        M.EvalSummary.from_dict({"step": 3, "rates": {}})
+    with pytest.raises(ValueError, match=r"step, epoch: expected the evaluated step and epoch, got None, None"):
+        M.summarize_evaluation(results).point()
+
+
+def test_episode_record_is_read_once_with_clear_errors():
+    from lightning_vrob.sim.rollout import EpisodeResult, EpisodeSpec, episode_key
+
+    spec = EpisodeSpec("s", 2, 7, "camera", seed=11, severity=3)
+    res = EpisodeResult.failed(spec, "policy error: NaN", steps=4, worker=1)
+    rec = M.EpisodeRecord.coerce(res)
+    assert (rec.suite, rec.task_id, rec.init_state, rec.condition, rec.seed, rec.severity) == (
+        "s",
+        2,
+        7,
+        "camera",
+        11,
+        3,
+    )
+    assert rec.crashed and not rec.success and rec.steps == 4 and rec.worker == 1 and rec.plan_index is None
+    assert episode_key(rec) == episode_key(spec) == episode_key(res) == ("s", 2, 7, "camera", 11, 3)
+    assert M.episode_crashed(res) and not M.episode_success(res) and M.EpisodeRecord.coerce(rec) is rec
+    # a runner's dict: numpy-free JSON types, the plan's fields first, the evaluation's context after
+    out = M.EpisodeRecord.from_result({"success": True, "error": None, "score": 0.9, "suite": "other"}, spec,
+                                      plan_index=3, global_step=100, epoch=2)  # fmt: skip
+    assert out.suite == "s" and out.success and not out.crashed and out.error == "" and out.extra == {"score": 0.9}
+    assert (out.plan_index, out.global_step, out.epoch, out.task_id) == (3, 100, 2, 2)
+    line = json.loads(out.to_json())
+    assert list(line)[:6] == ["suite", "task_id", "init_state", "condition", "seed", "severity"]
+    assert line["score"] == 0.9 and line["crashed"] is False and M.EpisodeRecord.from_json(out.to_json()) == out
+    # a crashed record is never a success; nan written as null
+    crashed = M.EpisodeRecord.from_dict({"suite": "s", "success": True, "crashed": True, "wall_s": float("nan")})
+    assert crashed.crashed and not crashed.success and json.loads(crashed.to_json())["wall_s"] is None
+    with pytest.raises(ValueError, match=r"results\[1\]: expected an episode record with field\(s\) \['success'\]"):
+        M.success_counts([{"suite": "s", "success": 1}, {"suite": "s", "condition": "clean"}])
+    with pytest.raises(ValueError, match=r"record: expected 'task_id' to be an int or None, got 'two'"):
+        M.EpisodeRecord.from_dict({"suite": "s", "task_id": "two", "success": True})
+    with pytest.raises(
+        TypeError, match=r"results\[0\]: expected an episode result \(EpisodeResult, EpisodeRecord or a "
+    ):
+        M.success_counts([3])
 
 
 def test_success_counts_requires_fields():
-    with pytest.raises(ValueError, match=r"results\[0\]: expected fields 'suite' and 'condition'"):
+    with pytest.raises(ValueError, match=r"results\[0\]: expected an episode record with field\(s\) \['suite'\]"):
         M.success_counts([{"condition": "clean", "success": True}])
 
 

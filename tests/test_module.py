@@ -122,7 +122,7 @@ def test_backbone_is_chosen_by_its_registered_name():
 
 
 def test_constructor_validation():
-    with pytest.raises(ValueError, match="head: expected 'oft' or 'flow', got 'mlp'"):
+    with pytest.raises(ValueError, match=r"head: expected one of \['flow', 'oft'\] \(see register_head\), got 'mlp'"):
         MultiViewVLAModule(backbone="cnn", head="mlp")
     with pytest.raises(ValueError, match="chunk_len: expected a positive int, got 0"):
         MultiViewVLAModule(backbone="cnn", chunk_len=0)

@@ -5,11 +5,11 @@ evaluated in real LIBERO rollouts (shortened episodes) under clean, two shift ax
 """
 
 import csv
-import json
 from pathlib import Path
 
 import pytest
 
+from lightning_vrob.metrics import EvalSummary
 from lightning_vrob.recipe import (
     DataConfig,
     FastATConfig,
@@ -83,13 +83,16 @@ def test_report_table_from_two_short_runs(tmp_path):
     assert set(rows) == {"sft", "direct_at"}
     for r in runs:
         # the report counts as the callback logged: same rates (in %), n and Wilson interval per condition
-        summary = json.loads(max(Path(r["run_dir"]).glob("csv/closed_loop/*/summary.json")).read_text())
+        text = max(Path(r["run_dir"]).glob("csv/closed_loop/*/summary.json")).read_text()
+        summary = EvalSummary.from_json(text)
+        assert summary.to_json() == text  # the file reads back as the callback's summary
         row = rows[Path(r["run_dir"]).name]
         for col, cond in (("Original", "clean"), ("Camera", "camera"), ("Noise", "noise")):
-            assert float(row[col]) == pytest.approx(100 * summary["rates"][cond]), (col, row)
-            assert int(row[f"n_{col}"]) == summary["n"][cond] > 0
-            assert float(row[f"lo_{col}"]) == pytest.approx(100 * summary["intervals"][cond][0])
-            assert float(row[f"hi_{col}"]) == pytest.approx(100 * summary["intervals"][cond][1])
+            st = summary.stats[cond]
+            assert float(row[col]) == pytest.approx(100 * st.rate), (col, row)
+            assert int(row[f"n_{col}"]) == st.completed > 0
+            assert float(row[f"lo_{col}"]) == pytest.approx(100 * st.lo)
+            assert float(row[f"hi_{col}"]) == pytest.approx(100 * st.hi)
         assert row["Light"] in ("", "nan", "–")  # not evaluated: empty, not 0
     inter = {row["run"]: row for row in csv.DictReader(open(out / "interventions.csv"))}
     assert set(inter) == {"sft", "direct_at"} and all(r["regime"] for r in inter.values())

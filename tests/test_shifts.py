@@ -18,7 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lightning_vrob.conditions import SHIFT_AXES
 from lightning_vrob.sim import shifts as S
+from lightning_vrob.sim.bddl import parse_bddl_language, read_bddl_language
+from lightning_vrob.sim.liberoplus import liberoplus_axis, liberoplus_missing_assets, liberoplus_root, liberoplus_tasks
 from lightning_vrob.sim.shifts.base import signed
 
 LIBERO_INSTRUCTIONS = [
@@ -46,7 +49,7 @@ def _installed_libero_instructions() -> list[str]:
     for loc in spec.submodule_search_locations:
         for suite in ("libero_spatial", "libero_object", "libero_goal", "libero_10"):
             for f in sorted((Path(loc) / "libero" / "bddl_files" / suite).glob("*.bddl")):
-                out.append(S.read_bddl_language(f).lower())
+                out.append(read_bddl_language(f).lower())
     return out
 
 
@@ -54,7 +57,7 @@ def _installed_libero_instructions() -> list[str]:
 
 
 def test_make_shift_builds_every_condition():
-    for cond in S.SHIFT_CONDITIONS:
+    for cond in SHIFT_AXES:
         shift = S.make_shift(cond, severity=2, seed=3)
         assert isinstance(shift, S.Shift)
         assert shift.name == cond and shift.severity == 2 and shift.seed == 3
@@ -63,12 +66,9 @@ def test_make_shift_builds_every_condition():
 
 
 def test_registry_covers_every_shift_axis():
-    from lightning_vrob.conditions import SHIFT_AXES
-
     reg = S.registered_shifts()
     assert tuple(reg) == SHIFT_AXES  # every axis registered, in the conditions' order
     assert all(issubclass(cls, S.Shift) and cls.name == axis for axis, cls in reg.items())
-    assert S.SHIFT_CONDITIONS is SHIFT_AXES
 
     class Fog(S.Shift):
         name = "fog"
@@ -79,24 +79,31 @@ def test_registry_covers_every_shift_axis():
     with pytest.raises(ValueError, match=r"Fog.name must be one of \['camera'.*got 'fog'"):
         S.register_shift(Fog)
     Fog.name = "camera"
-    with pytest.raises(ValueError, match="axis 'camera' is already registered by CameraShift"):
+    with pytest.raises(ValueError, match="register_shift: 'camera' is already registered by CameraShift"):
         S.register_shift(Fog)
     with pytest.raises(TypeError, match="expected a Shift subclass"):
         S.register_shift(dict)
     assert S.registered_shifts()["camera"] is S.CameraShift
 
 
-def test_sim_package_takes_condition_and_suite_names_from_conditions():
+def test_sim_package_takes_suite_names_from_conditions():
     import lightning_vrob.sim as sim
-    from lightning_vrob.conditions import ALL_LIBERO_SUITES, SHIFT_AXES
+    from lightning_vrob.conditions import ALL_LIBERO_SUITES, LIBERO_SUITES
     from lightning_vrob.sim import envs, rollout
 
-    assert sim.SHIFT_CONDITIONS is SHIFT_AXES and rollout.SHIFT_CONDITIONS is SHIFT_AXES
-    assert sim.LIBERO_SUITES is ALL_LIBERO_SUITES and envs.LIBERO_SUITES is ALL_LIBERO_SUITES
+    # one meaning per name: the paper's four suites, and all five with libero_90
+    assert sim.LIBERO_SUITES is LIBERO_SUITES and len(LIBERO_SUITES) == 4
+    assert sim.ALL_LIBERO_SUITES is ALL_LIBERO_SUITES and ALL_LIBERO_SUITES[-1] == "libero_90"
+    # the aliases are gone (the package is unreleased): SHIFT_AXES, make_env and quat_xyzw_to_axis_angle remain
+    for module, gone in ((envs, "LIBERO_SUITES"), (envs, "make_libero_env"), (envs, "quat_to_axis_angle")):
+        assert not hasattr(module, gone), gone
+    assert not any(hasattr(m, "SHIFT_CONDITIONS") for m in (sim, rollout, S))
 
 
 def test_make_shift_rejects_unknown_condition():
-    with pytest.raises(ValueError, match=r"`condition` must be one of \['camera', 'robot', .*'layout'\], got 'fog'"):
+    with pytest.raises(
+        ValueError, match=r"condition: expected one of \[.*'camera'.*\] \(see register_shift\), got 'fog'"
+    ):
         S.make_shift("fog")
 
 
@@ -151,19 +158,19 @@ def test_axes_draw_independent_numbers_and_stay_paired_per_episode():
     """Every axis used to seed from (seed, episode) alone: camera azimuth and robot joint offset were one draw."""
     for seed in (0, 1):
         firsts = {}
-        for cond in S.SHIFT_CONDITIONS:
+        for cond in SHIFT_AXES:
             shift = S.make_shift(cond, severity=3, seed=seed)
             firsts[cond] = shift._episode_rng(np.random.default_rng(seed)).random()
-        assert len(set(firsts.values())) == len(S.SHIFT_CONDITIONS), firsts  # two axes' first draws differ
-        no_rng = {c: S.make_shift(c, severity=3, seed=seed)._episode_rng(None).random() for c in S.SHIFT_CONDITIONS}
-        assert len(set(no_rng.values())) == len(S.SHIFT_CONDITIONS), no_rng
+        assert len(set(firsts.values())) == len(SHIFT_AXES), firsts  # two axes' first draws differ
+        no_rng = {c: S.make_shift(c, severity=3, seed=seed)._episode_rng(None).random() for c in SHIFT_AXES}
+        assert len(set(no_rng.values())) == len(SHIFT_AXES), no_rng
     # the measured case: seed 0, camera azimuth vs robot joint offset (both `_signed` draws at severity 3)
     cam = S.make_shift("camera", 3, seed=0)._episode_rng(None)
     rob = S.make_shift("robot", 3, seed=0)._episode_rng(None)
     az = S.CameraShift().sample(cam, 3)["azimuth_deg"] / S.CAMERA_TABLE[3]["azimuth_deg"]
     assert az != pytest.approx(signed(rob, 1.0))
     # paired: the same axis and episode draw the same numbers, at any severity; the axis's parameters count
-    for cond in S.SHIFT_CONDITIONS:
+    for cond in SHIFT_AXES:
         a, b = S.make_shift(cond, 2, seed=4), S.make_shift(cond, 5, seed=4)
         assert a.stream == b.stream
         assert a._episode_rng(np.random.default_rng(9)).random() == b._episode_rng(np.random.default_rng(9)).random()
@@ -525,13 +532,13 @@ class CanOfSoda_1(CustomObjects):
 
 def test_parse_bddl_language():
     text = BDDL_TEMPLATE.format(problem="P", language="Put  the bowl\n   on the plate", extra="")
-    assert S.parse_bddl_language(text) == "Put the bowl on the plate"
+    assert parse_bddl_language(text) == "Put the bowl on the plate"
     nested = "(define (problem P) (:language put the (red) bowl on the plate) (:objects a - b))"
-    assert S.parse_bddl_language(nested) == "put the (red) bowl on the plate"
+    assert parse_bddl_language(nested) == "put the (red) bowl on the plate"
     with pytest.raises(ValueError, match=r"BDDL has no non-empty '\(:language \.\.\.\)' field"):
-        S.parse_bddl_language("(define (problem P) (:objects a - b))")
+        parse_bddl_language("(define (problem P) (:objects a - b))")
     with pytest.raises(ValueError, match=r"unbalanced parentheses after '\(:language'"):
-        S.parse_bddl_language("(define (problem P) (:language put the bowl")
+        parse_bddl_language("(define (problem P) (:language put the bowl")
 
 
 def test_bddl_reader_is_one_stdlib_module():
@@ -539,7 +546,7 @@ def test_bddl_reader_is_one_stdlib_module():
 
     from lightning_vrob.sim import bddl
 
-    assert S.parse_bddl_language is bddl.parse_bddl_language and S.read_bddl_language is bddl.read_bddl_language
+    assert not hasattr(S, "read_bddl_language") and not hasattr(S, "liberoplus_tasks")  # one home each, no aliases
     text = BDDL_TEMPLATE.format(problem="LIBERO_Floor", language="Put  the (red) bowl\n on the plate", extra="")
     assert bddl.find_bddl_language(text) == "Put the (red) bowl on the plate"
     assert bddl.find_bddl_language("(define (problem P) (:objects a - b))") is None
@@ -555,13 +562,13 @@ def test_bddl_reader_is_one_stdlib_module():
 def test_read_bddl_language_names_the_file(tmp_path):
     good = tmp_path / "task.bddl"
     good.write_text(BDDL_TEMPLATE.format(problem="P", language="open the drawer", extra=""))
-    assert S.read_bddl_language(good) == "open the drawer"
+    assert read_bddl_language(good) == "open the drawer"
     bad = tmp_path / "bad.bddl"
     bad.write_text("(define (problem P))")
     with pytest.raises(ValueError, match="bad.bddl"):
-        S.read_bddl_language(bad)
+        read_bddl_language(bad)
     with pytest.raises(FileNotFoundError, match="BDDL file not found: .*missing.bddl"):
-        S.read_bddl_language(tmp_path / "missing.bddl")
+        read_bddl_language(tmp_path / "missing.bddl")
 
 
 def test_liberoplus_axis_from_task_names():
@@ -580,43 +587,43 @@ def test_liberoplus_axis_from_task_names():
         f"{BASE}_view_0_0_100_0_0_initstate_0": None,
     }
     for name, axis in cases.items():
-        assert S.liberoplus_axis(name) == axis, name
+        assert liberoplus_axis(name) == axis, name
 
 
 def test_liberoplus_tasks_take_language_from_bddl(tmp_path, monkeypatch):
     monkeypatch.delenv("LIBERO_PLUS_ROOT", raising=False)
     _write_liberoplus(tmp_path / "liberoplus")
     root = tmp_path / "liberoplus"
-    assert S.liberoplus_root(tmp_path) == root  # a checkout holding liberoplus/ is found too
+    assert liberoplus_root(tmp_path) == root  # a checkout holding liberoplus/ is found too
     monkeypatch.setenv("LIBERO_PLUS_ROOT", str(root))
-    assert S.liberoplus_root() == root
-    counts = {axis: len(S.liberoplus_tasks(axis, suites="libero_object")) for axis in S.SHIFT_CONDITIONS}
+    assert liberoplus_root() == root
+    counts = {axis: len(liberoplus_tasks(axis, suites="libero_object")) for axis in SHIFT_AXES}
     assert counts == {"camera": 1, "robot": 1, "language": 1, "light": 1, "background": 1, "noise": 1, "layout": 2}
-    (cam,) = S.liberoplus_tasks("camera")
+    (cam,) = liberoplus_tasks("camera")
     assert cam.language == "Pick the milk and place it in the basket"
     assert cam.bddl_file == root / "bddl_files" / "libero_object" / f"{BASE}.bddl"
     assert cam.params["view"] == {"azimuth": 11, "elevation": 15, "distance_pct": 100, "roll": 0, "tilt": 0}
     assert not re.search(r"\d", cam.language)
-    (lang,) = S.liberoplus_tasks("language")
+    (lang,) = liberoplus_tasks("language")
     assert lang.language == "Grasp the carton of milk and drop it into the basket"
-    (noise,) = S.liberoplus_tasks("noise")
+    (noise,) = liberoplus_tasks("noise")
     assert noise.params["noise"] == 14 and noise.params["noise_kind"] == "gaussian"
     assert noise.init_states_file == root / "init_files" / "libero_object" / f"{BASE}.pruned_init"
-    layout = S.liberoplus_tasks("layout")
+    layout = liberoplus_tasks("layout")
     assert all("libero_newobj" in str(t.init_states_file) for t in layout)
     with pytest.raises(ValueError, match=r"`axis` must be one of \['camera'"):
-        S.liberoplus_tasks("weather")
+        liberoplus_tasks("weather")
     with pytest.raises(ValueError, match="`suites` must be suite names"):
-        S.liberoplus_tasks("camera", suites=["../etc"])
+        liberoplus_tasks("camera", suites=["../etc"])
     with pytest.raises(FileNotFoundError, match="holds no LIBERO-Plus 'bddl_files' folder"):
-        S.liberoplus_root(tmp_path / "nowhere")
+        liberoplus_root(tmp_path / "nowhere")
 
 
 def test_liberoplus_missing_assets_reports_instead_of_failing(tmp_path, monkeypatch):
     monkeypatch.delenv("LIBERO_PLUS_ROOT", raising=False)
     root = tmp_path / "lp"
     _write_liberoplus(root)
-    reports = S.liberoplus_missing_assets(suites="libero_object", root=root)
+    reports = liberoplus_missing_assets(suites="libero_object", root=root)
     summary = {a: (r.n_tasks, r.n_runnable) for a, r in reports.items()}
     assert summary == {
         "camera": (1, 1),
@@ -635,18 +642,18 @@ def test_liberoplus_missing_assets_reports_instead_of_failing(tmp_path, monkeypa
     assert d["n_tasks"] == 2 and d["n_runnable"] == 1 and d["missing"]
     (root / "assets" / "scenes" / "lights").mkdir(parents=True)
     (root / "assets" / "scenes" / "lights" / "floor_light_sync_modified_7.xml").write_text("<mujoco/>")
-    assert S.liberoplus_missing_assets(axes="light", root=root)["light"].complete
+    assert liberoplus_missing_assets(axes="light", root=root)["light"].complete
     with pytest.raises(ValueError, match=r"`axis` must be one of"):
-        S.liberoplus_missing_assets(axes=["sun"], root=root)
+        liberoplus_missing_assets(axes=["sun"], root=root)
 
 
 def test_liberoplus_absent_gives_empty_results(tmp_path, monkeypatch):
     monkeypatch.delenv("LIBERO_PLUS_ROOT", raising=False)
-    if S.liberoplus_root() is not None:
+    if liberoplus_root() is not None:
         pytest.skip("a LIBERO-Plus package is installed here")
-    assert S.liberoplus_tasks("camera") == []
-    reports = S.liberoplus_missing_assets()
-    assert set(reports) == set(S.SHIFT_CONDITIONS)
+    assert liberoplus_tasks("camera") == []
+    reports = liberoplus_missing_assets()
+    assert set(reports) == set(SHIFT_AXES)
     assert all(r.n_tasks == 0 and not r.complete for r in reports.values())
 
 

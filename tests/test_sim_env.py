@@ -11,7 +11,8 @@ import pytest
 pytest.importorskip("libero.libero.envs")
 
 from lightning_vrob.sim import envs as sim_envs  # noqa: E402
-from lightning_vrob.sim.envs import SUITE_MAX_STEPS, make_env, quat_to_axis_angle, task_info  # noqa: E402
+from lightning_vrob.sim._mujoco import quat_xyzw_to_axis_angle  # noqa: E402
+from lightning_vrob.sim.envs import SUITE_MAX_STEPS, make_env, task_info  # noqa: E402
 
 pytestmark = pytest.mark.sim
 
@@ -140,10 +141,10 @@ def test_proprio_layout(env):
     p = env.proprio()
     assert p.shape == (8,) and p.dtype == np.float32
     np.testing.assert_allclose(p[:3], obs["robot0_eef_pos"], atol=1e-6)
-    np.testing.assert_allclose(p[3:6], quat_to_axis_angle(obs["robot0_eef_quat"]), atol=1e-5)
+    np.testing.assert_allclose(p[3:6], quat_xyzw_to_axis_angle(obs["robot0_eef_quat"]), atol=1e-5)
     np.testing.assert_allclose(p[6:], obs["robot0_gripper_qpos"], atol=1e-6)
     # axis-angle of a 180 degree rotation about x (gripper pointing down) has norm pi
-    assert np.linalg.norm(quat_to_axis_angle(np.array([1.0, 0.0, 0.0, 0.0]))) == pytest.approx(np.pi)
+    assert np.linalg.norm(quat_xyzw_to_axis_angle(np.array([1.0, 0.0, 0.0, 0.0]))) == pytest.approx(np.pi)
 
 
 class _DummyShift:

@@ -7,6 +7,7 @@ import unicodedata
 
 import pytest
 
+from lightning_vrob._cache import CACHE_ENV_VAR
 from lightning_vrob.backbones import tokenizer as tokmod
 from lightning_vrob.backbones.tokenizer import (
     QWEN3_5_NUM_BASE_TOKENS,
@@ -113,11 +114,11 @@ def test_stale_cache_is_not_used(tok, tmp_path):
     assert tokmod._load_cached(tmp_path / "missing") is None
 
 
-def test_default_cache_root_env(monkeypatch, tmp_path):
-    monkeypatch.setenv(tokmod.CACHE_ENV_VAR, str(tmp_path))
-    assert tokmod.default_cache_root() == tmp_path
-    monkeypatch.delenv(tokmod.CACHE_ENV_VAR)
-    assert tokmod.default_cache_root().parts[-2:] == (".cache", "lightning_vrob")
+def test_default_cache_dir_env(monkeypatch, tmp_path):
+    monkeypatch.setenv(CACHE_ENV_VAR, str(tmp_path))
+    assert tokmod._cache_dir_for(None) == tmp_path / tokmod._CACHE_SUBDIR
+    monkeypatch.delenv(CACHE_ENV_VAR)
+    assert tokmod._cache_dir_for(None).parts[-3:-1] == (".cache", "lightning_vrob")
 
 
 def test_missing_local_path_names_argument(tmp_path):

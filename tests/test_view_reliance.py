@@ -460,17 +460,12 @@ def test_resumed_probe_keeps_the_checkpoint_frame_set():
         small._build(_FakeTrainer())
 
 
-def test_state_key_names_and_old_checkpoints():
+def test_state_key_and_names():
     a = ViewRelianceProbe(eps=2 / 255)
     assert a.state_key != ViewRelianceProbe(eps=2 / 255, norm="l2").state_key  # linf and l2 probes apart
     assert a.state_key != ViewRelianceProbe(eps=2 / 255, name="b").state_key
     assert a.state_key == ViewRelianceProbe(eps=2 / 255, batch_size=7).state_key  # not what tells them apart
     assert ViewRelianceProbe(name="coarse").metrics_prefix == "val/probe/coarse"
-    # a checkpoint saved under the key of earlier versions (draws, per_draw, eps, seed) still restores
-    old_key = "ViewRelianceProbe{'draws': 3, 'per_draw': 128, 'eps': 0.00784313725490196, 'seed': 0}"
-    ckpt = {"callbacks": {old_key: {"history": [{"step": 5.0}]}}}
-    a.on_load_checkpoint(None, None, ckpt)  # type: ignore[arg-type]
-    assert ckpt["callbacks"][a.state_key] == {"history": [{"step": 5.0}]}
 
 
 def test_two_named_probes_in_one_trainer(tmp_path):

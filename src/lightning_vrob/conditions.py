@@ -45,7 +45,9 @@ __all__ = [
 ]
 
 VIEW_NAMES: tuple[str, str] = ("third", "wrist")
-"""The two camera names used everywhere (training batches, evaluation, logs)."""
+"""The two camera names used everywhere (training batches, evaluation, logs), in a fixed order: third-person
+(agentview) first, wrist second. Defined here, where it stays importable without torch; the batch contract
+(:mod:`lightning_vrob.batch`) re-exports it."""
 
 SHIFT_AXES: tuple[str, ...] = ("camera", "robot", "language", "light", "background", "noise", "layout")
 """The seven LIBERO-Plus distribution-shift axes, in the paper's table order."""
@@ -63,7 +65,7 @@ LIBERO_SUITES: tuple[str, ...] = ("libero_spatial", "libero_object", "libero_goa
 """The four LIBERO suites the paper trains and evaluates on (and LIBERO-Plus perturbs)."""
 
 ALL_LIBERO_SUITES: tuple[str, ...] = (*LIBERO_SUITES, "libero_90")
-"""Every LIBERO suite the simulator adapter can build."""
+"""Every LIBERO suite the simulator adapter can build: :data:`LIBERO_SUITES` plus ``libero_90``."""
 
 _VIEW_RE = re.compile(r"^(blackout|gray)_([a-z]+)$")
 _BLUR_RE = re.compile(r"^blur_([a-z]+)_(\d+(?:\.\d+)?)$")

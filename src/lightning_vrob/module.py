@@ -37,7 +37,7 @@ from typing_extensions import override
 
 from lightning_vrob.backbones.lora import PAPER_TARGETS, LoraSpec
 from lightning_vrob.batch import VIEW_NAMES, validate_batch, validate_views
-from lightning_vrob.heads import build_head
+from lightning_vrob.heads import get_head
 
 TINY_QWEN = "tiny-qwen3.5"
 SMALL_CNN = "cnn"
@@ -116,7 +116,8 @@ class MultiViewVLAModule(L.LightningModule):
     Args:
         backbone: ``"tiny-qwen3.5"``, ``"cnn"`` or a local path / hub id of a VLM checkpoint (Qwen3.5,
             Qwen3-VL, PaliGemma). Ignored when ``backbone_module`` is given.
-        head: ``"oft"`` (L1 regression of the chunk, the paper's primary head) or ``"flow"`` (PI-style).
+        head: ``"oft"`` (L1 regression of the chunk, the paper's primary head), ``"flow"`` (PI-style) or another
+            name given to :func:`~lightning_vrob.heads.register_head`.
         chunk_len: action chunk length T (paper: 8).
         action_dim: action dimension A (LIBERO: 7).
         proprio_dim: proprio dimension P fed to the head; 0 disables proprio.
@@ -155,7 +156,7 @@ class MultiViewVLAModule(L.LightningModule):
     def __init__(
         self,
         backbone: str = TINY_QWEN,
-        head: Literal["oft", "flow"] = "oft",
+        head: str = "oft",
         chunk_len: int = 8,
         action_dim: int = 7,
         proprio_dim: int = 8,
@@ -178,8 +179,7 @@ class MultiViewVLAModule(L.LightningModule):
         lean_checkpoint: bool = True,
     ) -> None:
         super().__init__()
-        if head not in ("oft", "flow"):
-            raise ValueError(f"head: expected 'oft' or 'flow', got {head!r}")
+        head_factory = get_head(head)  # fails first (and names the registered heads) on an unknown head
         for name, val in (("chunk_len", chunk_len), ("action_dim", action_dim), ("image_size", image_size)):
             if not isinstance(val, int) or val < 1:
                 raise ValueError(f"{name}: expected a positive int, got {val!r}")
@@ -209,8 +209,7 @@ class MultiViewVLAModule(L.LightningModule):
                 lora=spec if lora else None,
                 hidden_size=hidden_size,
             )
-        self.head = build_head(
-            head,
+        self.head = head_factory(
             hidden_size=int(self.backbone.hidden_size),
             chunk_len=chunk_len,
             action_dim=action_dim,

@@ -29,7 +29,7 @@ from typing import Any
 
 from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import VIEW_NAMES, format_strength, parse_condition
-from lightning_vrob.metrics import DEFAULT_SUFFICIENT_RATIO, REGIMES
+from lightning_vrob.metrics import DEFAULT_SUFFICIENT_RATIO, REGIMES, EvalPoint
 from lightning_vrob.metrics import regime as regime_of
 
 __all__ = ["corruption_pairs", "plot_curves", "plot_probe_scatter", "plot_reliance_map", "plot_success_profile"]
@@ -108,10 +108,12 @@ def _kind(key: str) -> str:
 
 
 def _is_success(key: str) -> bool:
-    """Whether ``key`` names a success rate: a condition, ``val/rollout/<condition>[/<suite>]/success``, Total."""
+    """Whether ``key`` names a success rate: a condition, Total or ``val/rollout/[<name>/]<condition>[/<suite>]/success``
+    (an evaluator's name first)."""
+    parts = [key]
     if key.startswith("val/rollout/") and key.endswith("/success"):
-        key = key[len("val/rollout/") :].split("/", 1)[0]
-    return key == "shift_total" or _kind(key) != ""
+        parts = key[len("val/rollout/") :].split("/")[:2]  # the condition, or an evaluator's name and the condition
+    return any(k == "shift_total" or _kind(k) != "" for k in parts)
 
 
 def corruption_pairs(conditions: Iterable[str]) -> list[tuple[str, str, str]]:
@@ -333,6 +335,8 @@ def _histories(history: Any) -> tuple[dict[str, list[Mapping[str, Any]]], bool]:
     """Validate and sort ``history`` (one policy's sequence or ``name -> sequence``); returns (by name, single)."""
     single = not isinstance(history, Mapping)
     named = {"": history} if single else dict(history)
+    # a ClosedLoopEvalCallback's history (EvalPoint entries) is read in its dict form
+    named = {n: [h.to_dict() if isinstance(h, EvalPoint) else h for h in hist] for n, hist in named.items()}
     if not named or any(not h for h in named.values()):
         raise ValueError("history: expected at least one evaluation, got an empty sequence")
     out = {}
@@ -392,7 +396,7 @@ def _style_panel(ax: Any, key: str, success: bool) -> None:
 
 
 def plot_curves(
-    history: Sequence[Mapping[str, Any]] | Mapping[str, Sequence[Mapping[str, Any]]],
+    history: Sequence[Mapping[str, Any] | EvalPoint] | Mapping[str, Sequence[Mapping[str, Any] | EvalPoint]],
     path: str | Path,
     *,
     keys: Sequence[str] | None = None,
@@ -402,7 +406,8 @@ def plot_curves(
     """Write success per condition (and other diagnostics) against the training step as a PNG.
 
     An evaluation is ``{"step": int, "rates": {key: value}}`` with optional ``"intervals": {key: (lo, hi)}``,
-    ``"collapse_index"`` (float) and ``"collapse_index_interval"`` ((lo, hi)). Keys naming a condition (or
+    ``"collapse_index"`` (float) and ``"collapse_index_interval"`` ((lo, hi)), or a
+    :class:`~lightning_vrob.metrics.EvalPoint` (``ClosedLoopEvalCallback.history``). Keys naming a condition (or
     ``val/rollout/<condition>/success``) are success fractions, drawn in percent; other keys (e.g.
     ``val/probe/grad_share_third``) are drawn as they are. Intervals are drawn as bands.
 

@@ -40,7 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ..batch import VIEW_NAMES, BatchContractError
+from ..batch import VIEW_NAMES, validate_instruction, validate_views
 
 log = logging.getLogger(__name__)
 
@@ -500,26 +500,10 @@ class HFVLMBackbone(nn.Module):
         self._pad_id = int(pad)
 
     def _check_inputs(self, views: Any, instruction: Any) -> int:
-        if not isinstance(views, Mapping) or set(views) != set(VIEW_NAMES):
-            got = sorted(views) if isinstance(views, Mapping) else type(views).__name__
-            raise BatchContractError(f"views: expected a dict with keys {list(VIEW_NAMES)}, got {got}")
-        b = None
-        for name in VIEW_NAMES:
-            x = views[name]
-            if not isinstance(x, Tensor) or x.ndim != 4 or x.shape[1] != 3 or not x.is_floating_point():
-                desc = f"{tuple(x.shape)} {x.dtype}" if isinstance(x, Tensor) else type(x).__name__
-                raise BatchContractError(f"views[{name!r}]: expected a float Tensor (B,3,H,W) in [0,1], got {desc}")
-            if b is None:
-                b = int(x.shape[0])
-            elif x.shape[0] != b:
-                raise BatchContractError(f"views[{name!r}]: expected batch size {b}, got {x.shape[0]}")
-        if isinstance(instruction, str) or not isinstance(instruction, Sequence) or len(instruction) != b:
-            n = len(instruction) if isinstance(instruction, Sequence) and not isinstance(instruction, str) else None
-            raise BatchContractError(
-                f"instruction: expected list[str] of length {b}, got {type(instruction).__name__}"
-                + (f" of length {n}" if n is not None else "")
-            )
-        assert b is not None
+        # the batch contract's checks, less the value range: that one costs a device sync per view, on every forward
+        # of every attack step (the module's validate_batch checks the values of the training batches)
+        b = validate_views(views, check_values=False)
+        validate_instruction(instruction, b)
         return b
 
     # ------------------------------------------------------------------ preprocessing

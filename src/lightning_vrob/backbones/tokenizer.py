@@ -28,7 +28,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from lightning_vrob._cache import CACHE_ENV_VAR, cache_root
+from lightning_vrob._cache import cache_root
 
 log = logging.getLogger(__name__)
 
@@ -96,10 +96,6 @@ _TIKTOKEN_RESOURCE = "qwen3_6.tiktoken"  # the package's Qwen3.5 / Qwen3.6 vocab
 
 _MEMO: dict[str, Any] = {}
 _LOCK = threading.Lock()
-
-
-default_cache_root = cache_root
-"""Root of lightning_vrob's cache (:func:`lightning_vrob._cache.cache_root`), kept under this name for callers."""
 
 
 def _source_version() -> str:
@@ -186,7 +182,7 @@ def check_qwen3_5_tokenizer(tok: Any) -> None:
 
 
 def _cache_dir_for(cache_dir: str | os.PathLike[str] | None) -> Path:
-    return Path(cache_dir).expanduser() if cache_dir is not None else default_cache_root() / _CACHE_SUBDIR
+    return Path(cache_dir).expanduser() if cache_dir is not None else cache_root() / _CACHE_SUBDIR
 
 
 def _load_cached(folder: Path) -> Any | None:
@@ -312,7 +308,6 @@ def marker_token_counts(
 
 
 __all__ = [
-    "CACHE_ENV_VAR",
     "DEFAULT_QUERY_MARKERS",
     "QWEN3_5_NUM_BASE_TOKENS",
     "QWEN3_5_SPECIAL_TOKENS",
@@ -320,7 +315,6 @@ __all__ = [
     "build_qwen3_5_tokenizer",
     "check_qwen3_5_tokenizer",
     "count_tokens",
-    "default_cache_root",
     "load_qwen_tokenizer",
     "marker_token_counts",
 ]

@@ -5,55 +5,32 @@ One folder per evaluation, ``<dirpath>/epoch=E-step=S`` (``-vN`` when a *finishe
 
 - ``plan.json``: the plan's hash and size, written first; an unfinished folder with the same plan is resumed;
 - ``episodes.partial.rank<R>.jsonl``: each rank appends one record per finished episode (fsynced), never
-  rewritten: what an interrupted evaluation resumes from;
+  rewritten: what an interrupted evaluation resumes from (records are :class:`~lightning_vrob.metrics.EpisodeRecord`
+  lines, :meth:`~lightning_vrob.metrics.EpisodeRecord.to_json`);
 - ``episodes.jsonl``: at the end, every planned episode once, in plan order (the progress logs and any earlier
   ``episodes.jsonl`` merged, earlier records kept as they were); then the progress logs are removed;
-- ``summary.json``: written last; its presence marks the evaluation finished.
+- ``summary.json``: written last (:meth:`~lightning_vrob.metrics.EvalSummary.to_json`); its presence marks the
+  evaluation finished.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
-import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import torch
 from lightning.pytorch.utilities import rank_zero_warn
+
+from lightning_vrob.metrics import EpisodeRecord, EvalSummary
 
 PARTIAL_GLOB = "episodes.partial.rank*.jsonl"
 
 
 def partial_log_path(eval_dir: Path, rank: int) -> Path:
     return eval_dir / f"episodes.partial.rank{rank}.jsonl"
-
-
-def jsonable(x: Any) -> Any:
-    """A JSON-serialisable copy of ``x`` (non-finite floats become None)."""
-    if isinstance(x, Mapping):
-        return {str(k): jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, (str, int, float, bool)) or x is None:
-        return x
-    if isinstance(x, torch.Tensor) and x.numel() == 1:
-        return x.item()
-    if hasattr(x, "item") and callable(x.item):
-        try:
-            return x.item()
-        except (TypeError, ValueError):
-            pass
-    if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        return jsonable(dataclasses.asdict(x))
-    return repr(x)
 
 
 def plan_hash(keys: Sequence[tuple[Any, ...]]) -> str:
@@ -88,20 +65,27 @@ def open_eval_dir(base: Path, name: str, digest: str, n_episodes: int) -> tuple[
     return path, resumed
 
 
-def done_records(eval_dir: Path, keys: Sequence[tuple[Any, ...]], key_of: Any) -> dict[int, dict[str, Any]]:
+def done_records(
+    eval_dir: Path, keys: Sequence[tuple[Any, ...]], key_of: Callable[[EpisodeRecord], tuple[Any, ...]]
+) -> dict[int, EpisodeRecord]:
     """Records already written in ``eval_dir`` (``episodes.jsonl`` first, then the progress logs) by plan index.
 
-    A record counts only when its ``plan_index`` is in the plan and its episode key matches the plan's episode at
-    that index; the first record of an index wins (a record is never replaced).
+    A record counts only when it reads as an :class:`~lightning_vrob.metrics.EpisodeRecord`, its ``plan_index`` is
+    in the plan and its episode key matches the plan's episode at that index; the first record of an index wins (a
+    record is never replaced).
     """
     from lightning_vrob.sim.rollout import read_jsonl
 
-    out: dict[int, dict[str, Any]] = {}
+    out: dict[int, EpisodeRecord] = {}
     files = [eval_dir / "episodes.jsonl", *sorted(eval_dir.glob(PARTIAL_GLOB))]
     for f in files:
-        for rec in read_jsonl(f):
-            i = rec.get("plan_index")
-            if isinstance(i, int) and 0 <= i < len(keys) and i not in out and key_of(rec) == keys[i]:
+        for line in read_jsonl(f):
+            try:
+                rec = EpisodeRecord.from_dict(line, where=str(f))
+            except ValueError:
+                continue  # not a record of this callback's: not done
+            i = rec.plan_index
+            if i is not None and 0 <= i < len(keys) and i not in out and key_of(rec) == keys[i]:
                 out[i] = rec
     return out
 
@@ -115,14 +99,14 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def write_records(eval_dir: Path, records: Sequence[Mapping[str, Any]]) -> None:
+def write_records(eval_dir: Path, records: Sequence[EpisodeRecord]) -> None:
     """Write ``episodes.jsonl``: every record once by plan index, in plan order, earlier records kept.
 
     Records already in ``episodes.jsonl`` or in the progress logs win over ``records`` for their index (so a
     record written during the run is never replaced); the merged file replaces the old one atomically, then the
     progress logs (now contained in it) are removed.
     """
-    merged = {int(r["plan_index"]): dict(r) for r in records}
+    merged: dict[int, Any] = {int(r.plan_index): r for r in records if r.plan_index is not None}
     existing_path = eval_dir / "episodes.jsonl"
     from lightning_vrob.sim.rollout import read_jsonl
 
@@ -130,14 +114,14 @@ def write_records(eval_dir: Path, records: Sequence[Mapping[str, Any]]) -> None:
         for rec in read_jsonl(f):
             if isinstance(rec.get("plan_index"), int) and rec["plan_index"] in merged:
                 merged[rec["plan_index"]] = rec  # the record on disk, as it was written
-    lines = [json.dumps(jsonable(merged[i])) for i in sorted(merged)]
+    lines = [r.to_json() if isinstance(r, EpisodeRecord) else json.dumps(r) for r in map(merged.get, sorted(merged))]
     _write_atomic(existing_path, "".join(line + "\n" for line in lines))
     for f in eval_dir.glob(PARTIAL_GLOB):
         f.unlink(missing_ok=True)
 
 
-def write_summary(eval_dir: Path, summary: Mapping[str, Any]) -> None:
-    _write_atomic(eval_dir / "summary.json", json.dumps(jsonable(summary), indent=2))
+def write_summary(eval_dir: Path, summary: EvalSummary) -> None:
+    _write_atomic(eval_dir / "summary.json", summary.to_json())
 
 
 def log_images(loggers: Sequence[Any], images: Mapping[str, Path], step: int) -> None:
@@ -165,15 +149,17 @@ def log_images(loggers: Sequence[Any], images: Mapping[str, Path], step: int) ->
             rank_zero_warn(f"ClosedLoopEvalCallback: logging images to {type(logger).__name__} failed: {err}")
 
 
-def log_videos(loggers: Sequence[Any], records: Sequence[Mapping[str, Any]], per_condition: int, step: int) -> None:
-    """Send the episodes' MP4s to every logger with a ``log_video`` method (``WandbLogger``), per condition."""
+def log_videos(
+    loggers: Sequence[Any], records: Sequence[EpisodeRecord], per_condition: int, step: int, prefix: str = "val/rollout"
+) -> None:
+    """Send the episodes' MP4s to every logger with a ``log_video`` method (``WandbLogger``), per condition, as
+    ``<prefix>/<condition>/video``."""
     if per_condition <= 0:
         return
     paths: dict[str, list[str]] = {}
     for rec in records:
-        p = rec.get("video_path")
-        if p and Path(p).is_file():
-            paths.setdefault(rec["condition"], []).append(str(p))
+        if rec.video_path and Path(rec.video_path).is_file():
+            paths.setdefault(rec.condition, []).append(rec.video_path)
     for logger in loggers:
         log_video = getattr(logger, "log_video", None)
         if not callable(log_video):
@@ -181,17 +167,17 @@ def log_videos(loggers: Sequence[Any], records: Sequence[Mapping[str, Any]], per
         for cond, vids in paths.items():
             vids = vids[:per_condition]
             try:
-                log_video(key=f"val/rollout/{cond}/video", videos=vids, step=step, format=["mp4"] * len(vids))
+                log_video(key=f"{prefix}/{cond}/video", videos=vids, step=step, format=["mp4"] * len(vids))
             except Exception as err:  # noqa: BLE001 - a logger failure must not abort training
                 rank_zero_warn(f"ClosedLoopEvalCallback: {type(logger).__name__}.log_video failed: {err}")
 
 
-def gather_records(records: list[dict[str, Any]], world: int) -> list[dict[str, Any]]:
-    """All ranks' episode records (``torch.distributed.all_gather_object``; records are small dicts)."""
+def gather_records(records: list[EpisodeRecord], world: int) -> list[EpisodeRecord]:
+    """All ranks' episode records (``torch.distributed.all_gather_object``; records are small dataclasses)."""
     import torch.distributed as dist
 
     if world <= 1 or not (dist.is_available() and dist.is_initialized()):
         return records
     out: list[Any] = [None] * world
-    dist.all_gather_object(out, [jsonable(r) for r in records])
+    dist.all_gather_object(out, list(records))
     return [r for part in out for r in (part or [])]

@@ -13,12 +13,10 @@ problem with the same exception type:
 - :func:`fork_rng_for` forks the global RNG of the CPU and the views' device around extra forwards;
 - :func:`module_mode` runs a block in train or eval mode and leaves no trace (flags, BatchNorm statistics);
 - :func:`seeded_generator` gives a generator seeded from integer keys, cached per device;
-- :func:`migrate_state_key` lets checkpoints saved before a callback had its own ``state_key`` load;
 - :func:`validate_name` and :func:`warn_if_metrics_collide` keep several instances' metrics apart;
 - :func:`float32_block` runs a block in true float32 (autocast and TF32 off);
-- :func:`slice_batch`, :func:`concat_batches` and :func:`batch_to_device` handle contract batches;
 - :class:`NamedCallback` is the base of the callbacks several instances of may share a Trainer (``name``,
-  ``metrics_prefix``, a ``state_key`` from the arguments, legacy keys migrated on load), and
+  ``metrics_prefix``, a ``state_key`` from the arguments), and
   :class:`ScheduledCallback` adds the step schedule and micro-batch counter of the callbacks that edit
   training batches.
 """
@@ -217,24 +215,6 @@ def should_log(trainer: Any) -> bool:
         return True
 
 
-def migrate_state_key(callback: Any, checkpoint: MutableMapping[str, Any], *legacy_keys: str) -> None:
-    """Let a checkpoint saved under an older ``state_key`` of ``callback`` restore it.
-
-    Before the callbacks built their ``state_key`` from their arguments, their state was saved under the class
-    name (Lightning's default key) or under an older argument set. When the checkpoint has no entry under
-    ``callback.state_key`` but one under a legacy key (``legacy_keys``, then the class name), that entry is
-    copied to the new key: one instance per class (or per old key) was all such a checkpoint could hold, so the
-    entry is unambiguous. Call it from ``on_load_checkpoint``, which Lightning runs before ``load_state_dict``.
-    """
-    states = checkpoint.get("callbacks")
-    if not isinstance(states, MutableMapping) or callback.state_key in states:
-        return
-    for key in (*legacy_keys, type(callback).__qualname__):
-        if key in states:
-            states[callback.state_key] = states[key]
-            return
-
-
 def validate_name(name: object) -> str | None:
     """Check a callback's optional ``name`` (a part of its metric names); raise ``ValueError`` naming it otherwise.
 
@@ -262,9 +242,6 @@ def warn_if_metrics_collide(trainer: Any, callback: Any) -> None:
         )
 
 
-_FLOAT_DTYPES = (torch.float32, torch.float64)
-
-
 @contextmanager
 def float32_block(device: torch.device) -> Iterator[None]:
     """Autocast off and, on CUDA, TF32 off (10-bit mantissas), so matmuls and convolutions run in true float32.
@@ -284,62 +261,12 @@ def float32_block(device: torch.device) -> Iterator[None]:
             torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = matmul, cudnn
 
 
-def slice_batch(batch: Mapping[str, Any], i: int, j: int) -> dict[str, Any]:
-    """Samples ``i:j`` of a contract batch (views, tensors with a batch dimension, lists); other values as they are."""
-    out: dict[str, Any] = {}
-    for k, v in batch.items():
-        if k == "views":
-            out[k] = {n: t[i:j] for n, t in v.items()}
-        elif isinstance(v, Tensor) and v.ndim > 0:
-            out[k] = v[i:j]
-        elif isinstance(v, (list, tuple)):
-            out[k] = list(v[i:j])
-        else:
-            out[k] = v
-    return out
-
-
-def concat_batches(batches: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """One contract batch from several (views and tensors concatenated, lists joined); the first's other values."""
-    out: dict[str, Any] = {}
-    for k, v in batches[0].items():
-        if k == "views":
-            out[k] = {n: torch.cat([b["views"][n] for b in batches]) for n in v}
-        elif isinstance(v, Tensor):
-            out[k] = torch.cat([b[k] for b in batches])
-        elif isinstance(v, list):
-            out[k] = [x for b in batches for x in b[k]]
-        else:
-            out[k] = v
-    return out
-
-
-def batch_to_device(batch: Mapping[str, Any], device: torch.device, float32: bool = False) -> dict[str, Any]:
-    """Normal (non-inference) copies on ``device``, views as float32 (uint8 views scaled by 1/255): safe for autograd
-    even if the source was made in inference mode. With ``float32`` the other floating-point tensors (actions,
-    proprio) in half precisions are cast to float32 as well."""
-    out: dict[str, Any] = {}
-    for k, v in batch.items():
-        if k == "views":
-            out[k] = {
-                n: (t.float().div_(255.0) if t.dtype == torch.uint8 else t.float()).to(device).clone()
-                for n, t in v.items()
-            }
-        elif isinstance(v, Tensor):
-            v = v.float() if float32 and v.is_floating_point() and v.dtype not in _FLOAT_DTYPES else v
-            out[k] = v.to(device).clone()
-        else:
-            out[k] = v
-    return out
-
-
 class NamedCallback(Callback):
     """Base of the callbacks that several instances of may share a Trainer, told apart by an optional ``name``.
 
     Subclasses set :attr:`metrics_root` (e.g. ``"train/at"``), pass their ``name`` argument to this constructor
-    (checked by :func:`validate_name`), return the arguments that tell their instances apart from
-    :meth:`_state_key_arguments` (the :attr:`state_key` is built from them) and list older keys of their checkpoints
-    in :meth:`_legacy_state_keys`.
+    (checked by :func:`validate_name`) and return the arguments that tell their instances apart from
+    :meth:`_state_key_arguments` (the :attr:`state_key` is built from them).
 
     Raises:
         ValueError: ``name`` is not None or a non-empty string without leading/trailing ``/``.
@@ -360,22 +287,13 @@ class NamedCallback(Callback):
     @property
     @override
     def state_key(self) -> str:
-        """The class name with :meth:`_state_key_arguments`, then ``name`` when one was given (so an unnamed
-        instance keeps the key of checkpoints from before callbacks had names)."""
+        """The class name with :meth:`_state_key_arguments`, then ``name`` when one was given."""
         named = {} if self._name is None else {"name": self._name}
         return self._generate_state_key(**self._state_key_arguments(), **named)
 
     def _state_key_arguments(self) -> dict[str, Any]:
         """The constructor's arguments that tell two instances apart, in a fixed order (part of checkpoints' keys)."""
         return {}
-
-    def _legacy_state_keys(self) -> tuple[str, ...]:
-        """Keys that older checkpoints saved this callback's state under (besides the class name)."""
-        return ()
-
-    @override
-    def on_load_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict[str, Any]) -> None:
-        migrate_state_key(self, checkpoint, *self._legacy_state_keys())
 
 
 class ScheduledCallback(NamedCallback):
@@ -424,18 +342,14 @@ __all__ = [
     "NamedCallback",
     "ScheduledCallback",
     "check_protocol",
-    "batch_to_device",
     "check_strategy",
-    "concat_batches",
     "float32_block",
     "fork_rng_for",
     "loss_of",
-    "migrate_state_key",
     "module_mode",
     "resolve_view_choice",
     "seeded_generator",
     "should_log",
-    "slice_batch",
     "validate_name",
     "views_of",
     "warn_if_metrics_collide",

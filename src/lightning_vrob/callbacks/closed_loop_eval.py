@@ -14,6 +14,7 @@ observation only.
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -22,28 +23,24 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from typing_extensions import override
 
 from lightning_vrob._checks import is_int, is_real
 from lightning_vrob.callbacks import _closed_loop_files as files
+from lightning_vrob.callbacks._common import NamedCallback, warn_if_metrics_collide
 from lightning_vrob.callbacks._episode_plan import DEFAULT_CONDITIONS, build_episode_plan
-from lightning_vrob.conditions import LIBERO_SUITES, parse_condition
+from lightning_vrob.conditions import LIBERO_SUITES
 from lightning_vrob.metrics import (
     DEFAULT_SUFFICIENT_RATIO,
-    episode_crashed,
-    episode_record,
-    episode_success,
-    rollout_metric_name,
+    EpisodeRecord,
+    EvalPoint,
+    EvalSummary,
+    SuccessStat,
     summarize_evaluation,
 )
 
 Runner = Callable[..., Sequence[Any]]
-
-
-def _spec_field(spec: Any, name: str, default: Any = None) -> Any:
-    return spec.get(name, default) if isinstance(spec, Mapping) else getattr(spec, name, default)
 
 
 def _accepts(fn: Callable[..., Any]) -> tuple[set[str], bool]:
@@ -61,12 +58,7 @@ def _episode_key(obj: Any) -> tuple[Any, ...]:
     return episode_key(obj)
 
 
-def _metric(cond: str, suite: str | None, what: str) -> str:
-    """``val/rollout/<cond>[/<suite>]/<what>`` for what in success, success_lo, success_hi, n."""
-    return rollout_metric_name(cond, suite)[: -len("success")] + what
-
-
-class ClosedLoopEvalCallback(Callback):
+class ClosedLoopEvalCallback(NamedCallback):
     r"""Roll the policy out on an episode plan during validation and log success, collapse index and regime.
 
     At the end of a selected validation epoch (never during sanity checking) every rank runs its shard of
@@ -88,17 +80,21 @@ class ClosedLoopEvalCallback(Callback):
       when the plan has ``clean``, ``blackout_third`` and ``blackout_wrist``;
     - ``val/rollout/crashed``: number of crashed episodes.
 
+    With ``name`` every key has the name after its first two parts (``val/rollout/<name>/clean/success``,
+    ``val/view/<name>/collapse_index``, ...), so several evaluators in one Trainer log apart.
+
     An evaluation never logs a number it did not measure. A rate counts *completed* episodes only: an episode
     recorded with an ``error`` (a policy error, a worker that died twice or hung, a runner that raised) is
     crashed, reported with a warning and in ``val/rollout/crashed``, and never aborts training; a condition
     with no completed episode logs NaN (with a warning), never 0.
 
     Files, on global rank zero, under ``dirpath`` (default ``<trainer.log_dir>/closed_loop``), one folder
-    ``epoch=E-step=S`` per evaluation: ``episodes.jsonl`` (one record per planned episode, in plan order, crashed
-    ones included; each rank appends its records to a progress log as episodes finish and the logs are merged
-    at the end, no record ever rewritten), ``summary.json`` (rates, intervals, counts, collapse index, regime
-    name), ``reliance_map.png``, MP4 videos of the first ``video_episodes`` episodes per condition (rank zero's
-    shard, side-by-side views) under ``videos/``; and ``curves.png`` (success per condition against the step,
+    ``epoch=E-step=S`` per evaluation: ``episodes.jsonl`` (one :class:`~lightning_vrob.metrics.EpisodeRecord` per
+    planned episode, in plan order, crashed ones included; each rank appends its records to a progress log as
+    episodes finish and the logs are merged at the end, no record ever rewritten), ``summary.json``
+    (:meth:`~lightning_vrob.metrics.EvalSummary.to_json`: rates, intervals, counts, collapse index, regime name),
+    ``reliance_map.png``, MP4 videos of the first ``video_episodes`` episodes per condition (rank zero's shard,
+    side-by-side views) under ``videos/``; and ``curves.png`` (success per condition against the step,
     over all evaluations so far). Videos go to every logger with ``log_video`` (``WandbLogger``), the two
     pictures to ``TensorBoardLogger`` (``add_image``) and loggers with ``log_image`` (``WandbLogger``).
     An interrupted evaluation (Ctrl-C, a killed job) is finished in the same folder by the next evaluation at
@@ -110,13 +106,14 @@ class ClosedLoopEvalCallback(Callback):
         init_states: the first ``n`` init states per task, or explicit indices (paper: 50 per task). Use
             init states the policy did not train on (see ``train_overlap``).
         conditions: condition names (see the module docstring).
-        specs: an explicit plan (``EpisodeSpec`` objects) instead of the product above.
+        specs: an explicit plan (``EpisodeSpec`` objects, or mappings of their fields) instead of the product above.
         every_n_epochs: evaluate at validations of epochs with ``(epoch + 1) % every_n_epochs == 0`` (once per
             epoch). Give ``None`` to use ``every_n_steps`` alone.
         every_n_steps: evaluate at the first validation after each multiple of ``every_n_steps`` optimiser
             steps (combine with ``Trainer(val_check_interval=...)``). Exclusive with ``every_n_epochs``.
-        runner: ``runner(policy, specs, **kwargs) -> list[EpisodeResult]``; None:
-            :func:`lightning_vrob.sim.rollout.run_episodes`. Keyword arguments it does not accept are not passed.
+        runner: ``runner(policy, specs, **kwargs) -> list[EpisodeResult]`` (or dicts of its fields: at least
+            ``success``, or an ``error``; a result without them is recorded as crashed, the message naming the field);
+            None: :func:`lightning_vrob.sim.rollout.run_episodes`. Keyword arguments it does not accept are not passed.
         runner_kwargs: extra keyword arguments for the runner (e.g. env settings).
         num_workers: parallel env workers per rank (passed to the runner).
         video_episodes: MP4 videos of the first ``K`` episodes per condition (0: none).
@@ -139,6 +136,9 @@ class ClosedLoopEvalCallback(Callback):
             to the runner. Part of the protocol: evaluate at the detail the training frames were rendered at.
         render_detail_check: at ``setup``, when the datamodule has ``render_details`` (the details its training
             frames were rendered at), a mismatch with ``mesh_detail`` raises (``"raise"``) or warns (``"warn"``).
+        name: tells several evaluators in one Trainer apart: their metrics are logged under it (see above) and it is
+            part of the checkpoint key. The key is the plan, the schedule and the name, not ``dirpath``: a resumed run
+            whose folder moved keeps its curve points.
 
     Raises:
         ValueError: an argument is out of range or malformed (the message names it and its value); at ``setup``,
@@ -165,9 +165,11 @@ class ClosedLoopEvalCallback(Callback):
         >>> trainer = L.Trainer(callbacks=[cb], logger=False, enable_progress_bar=False, enable_model_summary=False,
         ...                     default_root_dir=tempfile.mkdtemp())
         >>> _ = trainer.validate(Policy(), torch.utils.data.DataLoader([0]), verbose=False)
-        >>> float(trainer.callback_metrics["val/view/collapse_index"]), cb.last["regime"]
-        (1.0, 'wrist_dominant')
+        >>> float(trainer.callback_metrics["val/view/collapse_index"]), cb.last.regime, cb.last.rates["clean"]
+        (1.0, 'wrist_dominant', 1.0)
     """
+
+    metrics_root = "val/rollout"
 
     def __init__(
         self,
@@ -194,8 +196,9 @@ class ClosedLoopEvalCallback(Callback):
         train_overlap: str = "raise",
         mesh_detail: int | str | None = "full",
         render_detail_check: str = "raise",
+        name: str | None = None,
     ) -> None:
-        super().__init__()
+        super().__init__(name)
         if every_n_epochs is not None and every_n_steps is not None:
             raise ValueError(
                 f"every_n_steps: give either every_n_epochs or every_n_steps, got every_n_epochs={every_n_epochs!r} "
@@ -236,12 +239,13 @@ class ClosedLoopEvalCallback(Callback):
             specs = list(specs)
             if not specs:
                 raise ValueError("specs: expected a non-empty sequence of EpisodeSpec, got an empty one")
-            for i, s in enumerate(specs):
-                cond, suite = _spec_field(s, "condition", "clean"), _spec_field(s, "suite")
-                if not isinstance(suite, str):
-                    raise ValueError(f"specs[{i}]: expected an EpisodeSpec with a suite name, got {s!r}")
-                parse_condition(cond)
-            self._plan = specs
+            from lightning_vrob.sim.rollout import EpisodeSpec
+
+            self._plan = [s if not isinstance(s, Mapping) else EpisodeSpec.from_dict(s, where=f"specs[{i}]")
+                          for i, s in enumerate(specs)]  # fmt: skip
+            for i, s in enumerate(self._plan):
+                if not isinstance(s, EpisodeSpec):
+                    raise ValueError(f"specs[{i}]: expected an EpisodeSpec (or a mapping of its fields), got {s!r}")
         else:
             self._plan = build_episode_plan(suites, task_ids, init_states, conditions, seed=seed, severity=severity)
         self._keys = [_episode_key(s) for s in self._plan]
@@ -249,8 +253,8 @@ class ClosedLoopEvalCallback(Callback):
         # full detail adds nothing, so folders and checkpoints written before the option existed still match)
         detail_key = [] if self._mesh_detail is None else [("mesh_detail", self._detail_tag)]
         self._plan_hash = files.plan_hash(self._keys + detail_key)
-        self._conditions = list(dict.fromkeys(_spec_field(s, "condition", "clean") for s in self._plan))
-        self._suites = list(dict.fromkeys(_spec_field(s, "suite") for s in self._plan))
+        self._conditions = list(dict.fromkeys(s.condition for s in self._plan))
+        self._suites = list(dict.fromkeys(s.suite for s in self._plan))
         self._every_n_epochs = every_n_epochs
         self._every_n_steps = every_n_steps
         self._runner = runner
@@ -268,12 +272,11 @@ class ClosedLoopEvalCallback(Callback):
         self._last_logged: dict[str, float] = {}
         self._last_epoch = -1
         self._last_bucket = 0
-        self.history: list[dict[str, Any]] = []
-        """One entry per evaluation: ``step``, ``epoch``, ``rates`` (pooled per condition), ``intervals``, ``n``,
-        ``collapse_index``, ``collapse_index_interval``, ``regime``; saved in checkpoints and drawn in
-        ``curves.png``."""
-        self.last: dict[str, Any] = {}
-        """Summary of the last evaluation (what ``summary.json`` holds)."""
+        self.history: list[EvalPoint] = []
+        """One :class:`~lightning_vrob.metrics.EvalPoint` per evaluation (step, epoch, pooled rates, intervals, n,
+        collapse index and its interval, regime); saved in checkpoints and drawn in ``curves.png``."""
+        self.last: EvalSummary | None = None
+        """The last evaluation's :class:`~lightning_vrob.metrics.EvalSummary` (what ``summary.json`` holds)."""
 
     @property
     def plan(self) -> list[Any]:
@@ -281,26 +284,25 @@ class ClosedLoopEvalCallback(Callback):
         return list(self._plan)
 
     @property
-    def state_key(self) -> str:
-        # what tells two instances apart (a cheap frequent plan and a full rare one): plan, schedule, folder
-        return self._generate_state_key(
-            plan=self._plan_hash,
-            every_n_epochs=self._every_n_epochs,
-            every_n_steps=self._every_n_steps,
-            dirpath=None if self._dirpath is None else str(self._dirpath),
-        )
+    def view_prefix(self) -> str:
+        """``val/view`` or ``val/view/<name>``: the prefix of the collapse index, regime and reliance map."""
+        return "val/view" if self._name is None else f"val/view/{self._name}"
 
-    @property
-    def _legacy_state_key(self) -> str:  # type: ignore[override]
-        # Lightning falls back to this key when loading: checkpoints written before state_key included the plan
-        # hash and the schedule stored the state under conditions and suites
-        return self._generate_state_key(conditions=tuple(self._conditions), suites=tuple(self._suites))
+    def _metric(self, cond: str, suite: str | None, what: str) -> str:
+        """``<metrics_prefix>/<cond>[/<suite>]/<what>`` for what in success, success_lo, success_hi, n."""
+        return "/".join([self.metrics_prefix, cond, *([suite] if suite else []), what])
+
+    @override
+    def _state_key_arguments(self) -> dict[str, Any]:
+        # what defines the evaluation (a cheap frequent plan and a full rare one differ), not where it is written
+        return dict(plan=self._plan_hash, every_n_epochs=self._every_n_epochs, every_n_steps=self._every_n_steps)
 
     # --------------------------------------------------------------------------------------- hooks
     @override
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
         if stage not in ("fit", "validate"):
             return
+        warn_if_metrics_collide(trainer, self)
         if not callable(getattr(pl_module, "predict_action_chunk", None)):
             raise AttributeError(
                 f"{type(pl_module).__name__} has no predict_action_chunk(views, instruction, proprio=None): "
@@ -381,7 +383,7 @@ class ClosedLoopEvalCallback(Callback):
         base = trainer.log_dir or trainer.default_root_dir  # log_dir broadcasts: called on every rank
         return Path(base) / "closed_loop"
 
-    def _open_eval_dir(self, trainer: L.Trainer, epoch: int, step: int) -> tuple[Path, dict[int, dict[str, Any]]]:
+    def _open_eval_dir(self, trainer: L.Trainer, epoch: int, step: int) -> tuple[Path, dict[int, EpisodeRecord]]:
         """This evaluation's folder (an unfinished one of the same plan is resumed) and the records already in it,
         chosen and read on rank zero and broadcast."""
         payload = None
@@ -398,7 +400,7 @@ class ClosedLoopEvalCallback(Callback):
 
     def _run_shard(
         self, trainer: L.Trainer, pl_module: L.LightningModule, todo: list[int], eval_dir: Path, step: int
-    ) -> dict[int, dict[str, Any]]:
+    ) -> dict[int, EpisodeRecord]:
         """Run the plan indices ``todo``; each record is appended to this rank's progress log as it finishes."""
         runner = self._resolve_runner()
         names, var_kw = _accepts(runner)
@@ -406,14 +408,14 @@ class ClosedLoopEvalCallback(Callback):
         specs = [self._plan[i] for i in todo]
         index_of = {self._keys[i]: i for i in todo}
         log = _progress_log(eval_dir, trainer.global_rank)
-        records: dict[int, dict[str, Any]] = {}
+        records: dict[int, EpisodeRecord] = {}
         epoch = int(trainer.current_epoch)
 
-        def record(i: int, res: Any) -> None:
-            if i in records:
-                return
-            records[i] = rec = self._record(i, res, step, epoch)
-            log.append(files.jsonable(rec))
+        def record(i: int, res: Any) -> EpisodeRecord:
+            if i not in records:
+                records[i] = self._record(i, res, step, epoch)
+                log.append_line(records[i].to_json())
+            return records[i]
 
         bar = None
         if self._progress_bar and rank_zero:
@@ -423,11 +425,13 @@ class ClosedLoopEvalCallback(Callback):
         n_ok = [0, 0]
 
         def on_result(result: Any) -> None:
-            i = index_of.get(_episode_key(result))
-            if i is not None:
-                record(i, result)
+            try:  # matched to the plan by its episode key; one the key does not match is recorded after the run
+                i = index_of.get(_episode_key(EpisodeRecord.coerce(result)))
+            except (TypeError, ValueError):
+                i = None
+            rec = record(i, result) if i is not None else None
             if bar is not None:
-                n_ok[0] += int(episode_success(result))
+                n_ok[0] += int(rec is not None and rec.success)
                 n_ok[1] += 1
                 bar.update(1)
                 bar.set_postfix(success=f"{n_ok[0] / n_ok[1]:.2f}")
@@ -466,18 +470,16 @@ class ClosedLoopEvalCallback(Callback):
             record(i, res)  # episodes the runner did not report through on_result
         return records
 
-    def _record(self, i: int, res: Any, step: int, epoch: int) -> dict[str, Any]:
-        spec = self._plan[i]
-        rec = {k: v for k, v in episode_record(spec).items() if k != "spec"}
-        rec.update({k: v for k, v in episode_record(res).items() if k != "spec"})
-        # the plan is the source of truth for what was evaluated
-        rec["suite"], rec["condition"] = _spec_field(spec, "suite"), _spec_field(spec, "condition", "clean")
-        rec["success"] = episode_success(res)
-        rec["crashed"] = episode_crashed(res)
-        rec.update(plan_index=i, global_step=step, epoch=epoch)
-        return rec
+    def _record(self, i: int, res: Any, step: int, epoch: int) -> EpisodeRecord:
+        """The record of plan episode ``i`` (the plan says what was evaluated); a result that is no episode result
+        (no ``success`` and no ``error``, a malformed field) is recorded as crashed, with the reason."""
+        context = dict(plan_index=i, global_step=step, epoch=epoch)
+        try:
+            return EpisodeRecord.from_result(res, self._plan[i], where=f"runner result of plan[{i}]", **context)
+        except (TypeError, ValueError) as err:
+            return EpisodeRecord.from_result({"success": False, "error": str(err)}, self._plan[i], **context)
 
-    def evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule) -> dict[str, Any]:
+    def evaluate(self, trainer: L.Trainer, pl_module: L.LightningModule) -> EvalSummary:
         """Run the plan now (every rank its shard), log the metrics, write the files; returns the summary.
 
         Episodes already recorded in this evaluation's folder (an interrupted evaluation) are not run again.
@@ -495,101 +497,81 @@ class ClosedLoopEvalCallback(Callback):
         pos = {k: j for j, k in enumerate(keys)}
         counts = torch.zeros(len(keys), 3, dtype=torch.float64)
         for rec in records:
-            j = pos[(rec["condition"], rec["suite"])]
-            counts[j, 0] += float(bool(rec["success"]) and not rec["crashed"])
-            counts[j, 1] += 1.0
-            counts[j, 2] += float(bool(rec["crashed"]))
+            j = pos[(rec.condition, rec.suite)]
+            counts[j] += torch.tensor([float(rec.success), 1.0, float(rec.crashed)], dtype=torch.float64)
         dev = pl_module.device
         counts = counts.to(dev, torch.float64 if dev.type != "mps" else torch.float32)
         counts = trainer.strategy.reduce(counts, reduce_op="sum").double().cpu()
         cells = {k: tuple(int(round(x)) for x in row) for k, row in zip(keys, counts.tolist(), strict=True) if row[1]}
         all_records = files.gather_records(records, world)  # every rank: the paired interval needs all episodes
 
-        summary = self._summarise(cells, all_records, step, epoch)
-        summary["mesh_detail"] = self._detail_tag
-        self._log(pl_module, summary, sync=world > 1)
-        summary["seconds"] = time.perf_counter() - t0
-        self.history.append(
-            {
-                "step": step,
-                "epoch": epoch,
-                "rates": dict(summary["rates"]),
-                "intervals": dict(summary["intervals"]),
-                "n": dict(summary["n"]),
-                "collapse_index": summary.get("collapse_index"),
-                "collapse_index_interval": summary.get("collapse_index_interval"),
-                "regime": summary.get("regime"),
-            }
+        summary = summarize_evaluation(
+            cells, all_records, conditions=self._conditions, sufficient_ratio=self._sufficient_ratio
         )
+        summary = dataclasses.replace(summary, step=step, epoch=epoch, mesh_detail=self._detail_tag)
+        self._log(pl_module, summary, sync=world > 1)
+        summary = dataclasses.replace(summary, seconds=time.perf_counter() - t0)
+        self.history.append(summary.point())
         if trainer.is_global_zero:
             self._write(trainer, eval_dir, summary, all_records)
         self.last = summary
         self._report(summary, all_records, eval_dir, step)
         return summary
 
-    def _summarise(
-        self, cells: dict[tuple[str, str], tuple[int, ...]], records: list[dict[str, Any]], step: int, epoch: int
-    ) -> dict[str, Any]:
-        out = summarize_evaluation(cells, records, conditions=self._conditions, sufficient_ratio=self._sufficient_ratio)
-        return {"step": step, "epoch": epoch, **out}
-
-    def _log(self, pl_module: L.LightningModule, summary: dict[str, Any], sync: bool) -> None:
+    def _log(self, pl_module: L.LightningModule, summary: EvalSummary, sync: bool) -> None:
         logged: dict[str, float] = {}
 
         def log(name: str, value: float) -> None:
             logged[name] = float(value)
             pl_module.log(name, float(value), on_step=False, on_epoch=True, sync_dist=sync, batch_size=1)
 
-        def log_rate(cond: str, suite: str | None, rate: float, interval: Sequence[float], n: int) -> None:
+        def log_rate(cond: str, suite: str | None, st: SuccessStat) -> None:
             # NaN (never 0) when nothing completed: a monitor keeps its key, the plots show a gap
-            log(_metric(cond, suite, "success"), rate)
-            log(_metric(cond, suite, "success_lo"), interval[0])
-            log(_metric(cond, suite, "success_hi"), interval[1])
-            log(_metric(cond, suite, "n"), n)
+            log(self._metric(cond, suite, "success"), st.rate)
+            log(self._metric(cond, suite, "success_lo"), st.lo)
+            log(self._metric(cond, suite, "success_hi"), st.hi)
+            log(self._metric(cond, suite, "n"), st.completed)
 
-        for cond, rate in summary["rates"].items():
-            log_rate(cond, None, rate, summary["intervals"][cond], summary["n"][cond])
+        for cond, st in summary.stats.items():
+            log_rate(cond, None, st)
             if self._log_per_suite:
-                for suite, r in summary["suite_rates"][cond].items():
-                    log_rate(cond, suite, r, summary["suite_intervals"][cond][suite], summary["suite_n"][cond][suite])
-        if "shift_total" in summary:
-            log_rate("shift_total", None, summary["shift_total"], summary["shift_total_interval"],
-                     summary["shift_total_n"])  # fmt: skip
-        log("val/rollout/crashed", summary["crashed"])
-        if "collapse_index" in summary:
-            log("val/view/collapse_index", summary["collapse_index"])
-            log("val/view/collapse_index_lo", summary["collapse_index_interval"][0])
-            log("val/view/collapse_index_hi", summary["collapse_index_interval"][1])
-            log("val/view/regime", summary["regime_code"])
+                for suite, per_suite in summary.suite_stats[cond].items():
+                    log_rate(cond, suite, per_suite)
+        if summary.shift_total is not None:
+            log_rate("shift_total", None, summary.shift_total)
+        log(f"{self.metrics_prefix}/crashed", summary.crashed)
+        if summary.collapse_index is not None and summary.regime_code is not None:
+            log(f"{self.view_prefix}/collapse_index", summary.collapse_index)
+            if summary.collapse_index_interval is not None:
+                log(f"{self.view_prefix}/collapse_index_lo", summary.collapse_index_interval[0])
+                log(f"{self.view_prefix}/collapse_index_hi", summary.collapse_index_interval[1])
+            log(f"{self.view_prefix}/regime", summary.regime_code)
         self._last_logged = logged
 
-    def _report(self, summary: dict[str, Any], records: list[dict[str, Any]], eval_dir: Path, step: int) -> None:
-        crashed = [r for r in records if r["crashed"]]
+    def _report(self, summary: EvalSummary, records: list[EpisodeRecord], eval_dir: Path, step: int) -> None:
+        crashed = [r for r in records if r.crashed]
         if crashed:
             errs = "; ".join(
-                f"{r['condition']}/{r['suite']}/task {r.get('task_id')}/init {r.get('init_state')}: {r.get('error')}"
-                for r in crashed[:3]
+                f"{r.condition}/{r.suite}/task {r.task_id}/init {r.init_state}: {r.error}" for r in crashed[:3]
             )
             rank_zero_warn(
-                f"ClosedLoopEvalCallback: {int(summary['crashed'])} episode(s) crashed and are left out of the "
+                f"ClosedLoopEvalCallback: {summary.crashed} episode(s) crashed and are left out of the "
                 f"success rates (first: {errs}); see {eval_dir / 'episodes.jsonl'}"
             )
-        if summary["no_completed"]:
+        if summary.no_completed:
             rank_zero_warn(
-                f"ClosedLoopEvalCallback: no completed episode for {summary['no_completed']}: their success is "
+                f"ClosedLoopEvalCallback: no completed episode for {summary.no_completed}: their success is "
                 "logged as NaN (not measured)"
             )
-        msg = ", ".join(f"{c} {r:.3f} (n={summary['n'][c]})" for c, r in summary["rates"].items())
+        msg = ", ".join(f"{c} {st.rate:.3f} (n={st.completed})" for c, st in summary.stats.items())
         extra = (
-            f"; collapse index {summary['collapse_index']:+.3f}, regime {summary['regime']}"
-            if "regime" in summary
+            f"; collapse index {summary.collapse_index:+.3f}, regime {summary.regime}"
+            if summary.collapse_index is not None
             else ""
         )
-        rank_zero_info(f"ClosedLoopEvalCallback: step {step}: {msg}{extra} ({summary['seconds']:.1f}s)")
+        rank_zero_info(f"ClosedLoopEvalCallback: step {step}: {msg}{extra} ({summary.seconds or 0.0:.1f}s)")
 
-    def _write(
-        self, trainer: L.Trainer, eval_dir: Path, summary: dict[str, Any], records: list[dict[str, Any]]
-    ) -> None:
+    def _write(self, trainer: L.Trainer, eval_dir: Path, summary: EvalSummary, records: list[EpisodeRecord]) -> None:
         files.write_records(eval_dir, records)
         files.write_summary(eval_dir, summary)  # last: marks the evaluation finished
         images: dict[str, Path] = {}
@@ -597,27 +579,28 @@ class ClosedLoopEvalCallback(Callback):
             from lightning_vrob.plots import plot_curves, plot_reliance_map
 
             try:
-                images["val/view/reliance_map"] = plot_reliance_map(
-                    summary["rates"],
+                images[f"{self.view_prefix}/reliance_map"] = plot_reliance_map(
+                    summary.rates,
                     eval_dir / "reliance_map.png",
-                    title=f"step {summary['step']}",
+                    title=f"step {summary.step}",
                     sufficient_ratio=self._sufficient_ratio,
-                    regime=summary.get("regime"),
-                    intervals={c: tuple(iv) for c, iv in summary["intervals"].items()},
+                    regime=summary.regime,
+                    intervals=summary.intervals,
                 )
             except ValueError:
                 pass  # no corruption pair in the plan (or none measured): nothing to map
-            images["val/rollout/curves"] = plot_curves(
+            images[f"{self.metrics_prefix}/curves"] = plot_curves(
                 self.history, eval_dir.parent / "curves.png", title="closed-loop success"
             )
-        files.log_images(trainer.loggers, images, summary["step"])
-        files.log_videos(trainer.loggers, records, self._video_episodes, summary["step"])
+        step = int(summary.step or 0)
+        files.log_images(trainer.loggers, images, step)
+        files.log_videos(trainer.loggers, records, self._video_episodes, step, prefix=self.metrics_prefix)
 
     # --------------------------------------------------------------------------------------- state
     @override
     def state_dict(self) -> dict[str, Any]:
         return {
-            "history": [files.jsonable(h) for h in self.history],
+            "history": [h.to_dict() for h in self.history],
             "last_epoch": self._last_epoch,
             "last_bucket": self._last_bucket,
             "last_logged": dict(self._last_logged),
@@ -625,7 +608,8 @@ class ClosedLoopEvalCallback(Callback):
 
     @override
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        self.history = [dict(h) for h in state_dict.get("history", [])]
+        # history entries are dicts in every checkpoint (EvalPoint.to_dict), read with defaults
+        self.history = [EvalPoint.from_dict(h) for h in state_dict.get("history", [])]
         self._last_epoch = int(state_dict.get("last_epoch", -1))
         self._last_bucket = int(state_dict.get("last_bucket", 0))
         self._last_logged = {str(k): float(v) for k, v in state_dict.get("last_logged", {}).items()}

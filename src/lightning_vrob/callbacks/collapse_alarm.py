@@ -26,7 +26,7 @@ from typing_extensions import override
 
 from lightning_vrob._checks import is_real
 from lightning_vrob.callbacks._common import NamedCallback, warn_if_metrics_collide
-from lightning_vrob.callbacks._schedule import StepSchedule, validate_int
+from lightning_vrob.callbacks._schedule import validate_int
 from lightning_vrob.callbacks.fast_at import FastATCallback
 from lightning_vrob.callbacks.view_swap import ViewSwapCallback
 
@@ -137,8 +137,6 @@ class CollapseAlarm(NamedCallback):
         self._count = 0
         self._direction: str | None = None
         self._missing_warned = False
-        # windows saved by checkpoints from before the scheduled callbacks saved their own (re-applied on resume)
-        self._legacy_schedules: dict[str, tuple[float, float]] = {}
         self.fired: list[dict[str, Any]] = []
         """One entry per firing: ``step``, ``direction`` (``"wrist"`` or ``"third"`` dominant) and the values."""
         self.history: list[dict[str, Any]] = []
@@ -154,11 +152,6 @@ class CollapseAlarm(NamedCallback):
             require=self._require,
             action=self._action,
         )
-
-    @override
-    def _legacy_state_keys(self) -> tuple[str, ...]:
-        # checkpoints from before ``patience``, ``require`` and ``action`` were part of the key
-        return (self._generate_state_key(monitors=self._monitors, low=self._low, high=self._high),)
 
     @property
     def consecutive(self) -> int:
@@ -237,20 +230,6 @@ class CollapseAlarm(NamedCallback):
         return fired
 
     @override
-    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        # Checkpoints written since the scheduled callbacks save their own window need nothing here. Older ones
-        # kept the windows in the alarm's state as {"<ClassName>:<k>": (prob, offset)}, the k-th instance of the
-        # class in the callback list.
-        if not self._legacy_schedules:
-            return
-        for cls in (ViewSwapCallback, FastATCallback):
-            for k, cb in enumerate(_peers(trainer, cls)):
-                window = self._legacy_schedules.get(f"{cls.__name__}:{k}")
-                if window is not None:
-                    cb.schedule = StepSchedule(window[0], window[1], cb.schedule.seed)
-        self._legacy_schedules = {}
-
-    @override
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         if trainer.sanity_checking:
             return
@@ -273,8 +252,6 @@ class CollapseAlarm(NamedCallback):
         self._direction = state_dict.get("direction")
         self.fired = [dict(f) for f in state_dict.get("fired", [])]
         self.history = [dict(h) for h in state_dict.get("history", [])]
-        legacy = state_dict.get("schedules", {})
-        self._legacy_schedules = {k: (float(v[0]), float(v[1])) for k, v in legacy.items()}
 
 
 def raise_swap_probability(trainer: Any, increment: float, max_prob: float = 1.0) -> list[tuple[float, float]]:

@@ -264,8 +264,7 @@ class FastATCallback(ScheduledCallback):
             prob=self._init_schedule.prob,
             schedule_offset=self._init_schedule.offset,
             seed=self._init_seed,
-            # the attack joins the key only when it is not the default, so older checkpoints keep theirs
-            **({} if self.attack == "pgd" else {"attack": self.attack}),
+            attack=self.attack,
         )
 
     # ------------------------------------------------------------------------------------------- public
@@ -477,5 +476,4 @@ class FastATCallback(ScheduledCallback):
         )
 
 
-# check_protocol, check_strategy and views_of moved to lightning_vrob.callbacks._common; re-exported here
-__all__ = ["FastATCallback", "check_protocol", "check_strategy", "l2_diameter", "views_of"]
+__all__ = ["FastATCallback", "l2_diameter"]

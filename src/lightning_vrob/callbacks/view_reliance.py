@@ -41,22 +41,16 @@ from typing_extensions import override
 
 from lightning_vrob._checks import is_real
 from lightning_vrob.attacks import NORMS, fgsm_rs
-from lightning_vrob.batch import replace_views, validate_batch
+from lightning_vrob.batch import batch_to_device, concat_batches, replace_views, slice_batch, validate_batch
 from lightning_vrob.callbacks._common import (
     NamedCallback,
-    batch_to_device,
     check_protocol,
-    concat_batches,
     float32_block,
     fork_rng_for,
     module_mode,
-    slice_batch,
     warn_if_metrics_collide,
 )
 from lightning_vrob.callbacks._schedule import mix_seed, validate_int
-
-# CollapseAlarm moved to collapse_alarm.py; re-exported under its old address (it imports nothing from here)
-from lightning_vrob.callbacks.collapse_alarm import CollapseAlarm, raise_swap_probability
 from lightning_vrob.conditions import VIEW_NAMES
 from lightning_vrob.metrics import paired_stats_from_sums
 from lightning_vrob.views import apply_intervention
@@ -288,11 +282,6 @@ class ViewRelianceProbe(NamedCallback):
     def _logged(self, values: Mapping[str, float]) -> dict[str, float]:
         """The statistics under this instance's metric names (``history`` keeps the canonical ones)."""
         return {self.metrics_prefix + k[len(_PREFIX) :]: float(v) for k, v in values.items()}
-
-    @override
-    def _legacy_state_keys(self) -> tuple[str, ...]:
-        # checkpoints from before ``alpha`` and ``norm`` were part of the key
-        return (self._generate_state_key(draws=self._draws, per_draw=self._per_draw, eps=self._eps, seed=self._seed),)
 
     # ------------------------------------------------------------------------------------------ probe set
     def _source(self, trainer: L.Trainer) -> Any:
@@ -636,4 +625,4 @@ class ViewRelianceProbe(NamedCallback):
                 self._built = None
 
 
-__all__ = ["PROBE_METRICS", "CollapseAlarm", "ViewRelianceProbe", "raise_swap_probability"]
+__all__ = ["PROBE_METRICS", "ViewRelianceProbe"]

@@ -36,7 +36,6 @@ from torch.utils.data import Dataset
 
 from lightning_vrob._checks import is_int
 from lightning_vrob.batch import VIEW_NAMES
-from lightning_vrob.data import sources as _sources
 from lightning_vrob.data.sources import (
     DataFormatError,
     EpisodeInfo,
@@ -49,14 +48,6 @@ from lightning_vrob.data.stats import ActionStats, as_action_stats, check_norm_m
 Stratify = Literal["task", "suite", "episode"]
 
 __all__ = ["MultiViewChunkDataset", "resize_images", "to_chw_float"]
-
-
-def __getattr__(name: str) -> Any:
-    # The episode sources lived here before lightning_vrob.data.sources existed; their names stay importable from
-    # this module (``from lightning_vrob.data.dataset import HDF5Source``), with the sources package as their owner.
-    if name in _sources.__all__:
-        return getattr(_sources, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _to_hw(size: int | Sequence[int] | None, name: str = "image_size") -> tuple[int, int] | None:

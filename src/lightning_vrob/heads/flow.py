@@ -14,6 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from lightning_vrob.heads._common import ChunkHead, check_positive, check_queries
+from lightning_vrob.heads.registry import register_head
 
 
 def time_embedding(t: Tensor, dim: int, max_period: float = 100.0) -> Tensor:
@@ -25,6 +26,7 @@ def time_embedding(t: Tensor, dim: int, max_period: float = 100.0) -> Tensor:
     return nn.functional.pad(emb, (0, dim - emb.shape[-1]))
 
 
+@register_head("flow")
 class FlowMatchingHead(ChunkHead):
     """Flow-matching head conditioned on the per-step action-query hidden states.
 

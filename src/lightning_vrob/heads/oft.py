@@ -9,8 +9,10 @@ from __future__ import annotations
 from torch import Tensor, nn
 
 from lightning_vrob.heads._common import ChunkHead, check_queries
+from lightning_vrob.heads.registry import register_head
 
 
+@register_head("oft")
 class OFTHead(ChunkHead):
     """Parallel-decoding MLP head with an L1 objective.
 

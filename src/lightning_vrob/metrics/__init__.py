@@ -2,6 +2,10 @@
 
 Closed-loop quantities (from rollouts):
 
+- episodes are :class:`EpisodeRecord` objects: every function here that takes episode results (``EpisodeResult``
+  objects, dicts, JSONL lines) reads each one once into a record (:meth:`EpisodeRecord.coerce`, errors name the
+  missing field); one evaluation's numbers are an :class:`EvalSummary` (:func:`summarize_evaluation`; the layout of
+  the closed-loop ``summary.json`` is its :meth:`EvalSummary.to_json`), a point of its curves an :class:`EvalPoint`;
 - success rates over *completed* episodes (an episode recorded with an ``error`` has no outcome: it is
   counted as crashed and left out of the rate), pooled per condition, per suite, and :func:`pooled_stat` /
   :func:`pooled_total` (the paper's "Total": pooled over all evaluated rollouts, **not** an average of per-axis
@@ -27,9 +31,10 @@ exactly with a sum all-reduce. :class:`SuccessRate` is the torchmetrics form (``
 states) for use inside a LightningModule; the callbacks stack all their counters into one tensor and
 reduce it with a single ``trainer.strategy.reduce(..., reduce_op="sum")``.
 
-Submodules: :mod:`~lightning_vrob.metrics.success` (counting and intervals), :mod:`~lightning_vrob.metrics.reliance`
-(naming, collapse index, regime, map), :mod:`~lightning_vrob.metrics.paired` (paired statistics),
-:mod:`~lightning_vrob.metrics.summary` (one evaluation's summary: :func:`summarize_evaluation`).
+Submodules: :mod:`~lightning_vrob.metrics.success` (episode records, counting and intervals),
+:mod:`~lightning_vrob.metrics.reliance` (naming, collapse index, regime, map), :mod:`~lightning_vrob.metrics.paired`
+(paired statistics and tests), :mod:`~lightning_vrob.metrics.summary` (one evaluation's summary:
+:class:`EvalSummary`, :class:`EvalPoint`, :func:`summarize_evaluation`).
 """
 
 from __future__ import annotations
@@ -37,6 +42,9 @@ from __future__ import annotations
 from lightning_vrob.conditions import DEFAULT_BLUR_STRENGTHS, SHIFT_AXES  # re-exports (older import path)
 from lightning_vrob.metrics.paired import (
     PairedStats,
+    across_seeds_test,
+    clustered_paired_test,
+    mcnemar_exact,
     paired_stats,
     paired_stats_from_sums,
     paired_sums,
@@ -58,14 +66,13 @@ from lightning_vrob.metrics.reliance import (
 )
 from lightning_vrob.metrics.success import (
     POOLED,
+    EpisodeRecord,
     SuccessRate,
     SuccessStat,
-    across_seeds_test,
-    clustered_paired_test,
+    as_records,
     episode_crashed,
     episode_record,
     episode_success,
-    mcnemar_exact,
     paired_blackout_successes,
     pooled_stat,
     pooled_total,
@@ -74,7 +81,7 @@ from lightning_vrob.metrics.success import (
     success_stats,
     wilson_interval,
 )
-from lightning_vrob.metrics.summary import summarize_evaluation
+from lightning_vrob.metrics.summary import EvalPoint, EvalSummary, summarize_evaluation
 
 __all__ = [
     "DEFAULT_BLUR_STRENGTHS",
@@ -83,10 +90,14 @@ __all__ = [
     "REGIMES",
     "REGIME_CODES",
     "SHIFT_AXES",
+    "EpisodeRecord",
+    "EvalPoint",
+    "EvalSummary",
     "PairedStats",
     "SuccessRate",
     "SuccessStat",
     "across_seeds_test",
+    "as_records",
     "clustered_paired_test",
     "collapse_index",
     "collapse_index_interval",

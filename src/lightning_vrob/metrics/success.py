@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
-from collections.abc import Iterable, Mapping, Sequence
+import operator
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import torch
@@ -18,62 +20,272 @@ POOLED: str = "all"
 
 
 # ---------------------------------------------------------------------------------------------- episodes
-def _get(result: Any, name: str, default: Any = None) -> Any:
-    if isinstance(result, Mapping):
-        if name in result:
-            return result[name]
-        spec = result.get("spec")
+def _opt_int(value: Any, name: str, where: str) -> int | None:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return None
+    if not isinstance(value, bool):
+        try:
+            return operator.index(value)
+        except TypeError:
+            pass
+        try:
+            f = float(value)
+        except (TypeError, ValueError):
+            f = math.nan
+        if f.is_integer():
+            return int(f)
+    raise ValueError(f"{where}: expected {name!r} to be an int or None, got {value!r}")
+
+
+def _opt_float(value: Any, name: str, where: str) -> float | None:
+    if value is None:
+        return None
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: expected {name!r} to be a number or None, got {value!r}") from None
+
+
+def _fields_of(obj: Any, where: str) -> dict[str, Any]:
+    """The fields of an episode result as one flat dict: a mapping, a dataclass (``EpisodeResult``, ``EpisodeSpec``),
+    an object with ``to_dict`` or plain attributes; a nested ``spec`` is merged in (the outer fields win)."""
+    if isinstance(obj, Mapping):
+        d = dict(obj)
+    elif dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        d = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    elif callable(getattr(obj, "to_dict", None)):
+        d = dict(obj.to_dict())
+    elif hasattr(obj, "__dict__"):
+        d = dict(vars(obj))
     else:
-        if hasattr(result, name):
-            return getattr(result, name)
-        spec = getattr(result, "spec", None)
-    if spec is not None:
-        return _get(spec, name, default)
-    return default
+        raise TypeError(f"{where}: expected an episode result (EpisodeResult, EpisodeRecord or a mapping), got "
+                        f"{type(obj).__name__}")  # fmt: skip
+    spec = d.pop("spec", None)
+    return d if spec is None else {**_fields_of(spec, f"{where}.spec"), **d}
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeRecord:
+    """One evaluated episode: what every function here counts and one line of the closed-loop ``episodes.jsonl``.
+
+    Results arrive as the rollout runner's ``EpisodeResult``, a user runner's dicts or JSONL lines; they are turned
+    into records once, at the boundary (:meth:`coerce`, :meth:`from_result`), with an error naming a missing or
+    malformed field; past it every field is typed. :meth:`to_dict` / :meth:`to_json` write a flat record (the
+    fields in order, then :attr:`extra`), :meth:`from_dict` / :meth:`from_json` read one back.
+
+    Attributes:
+        suite: the suite (required).
+        task_id: task index (None when the input did not say; so for ``init_state``, ``seed``, ``severity``).
+        init_state: init-state index.
+        condition: the condition name (``clean`` when the input did not say).
+        seed: the episode seed.
+        severity: shift severity.
+        success: the episode succeeded; always False for a crashed one.
+        steps: policy steps executed (None: not reported).
+        wall_s: seconds the episode took (None: not reported).
+        error: why the episode ended without an outcome (``""`` when it ran to the end).
+        instruction: the instruction the policy got.
+        video_path: MP4 of the episode (``""`` when none).
+        worker: index of the worker that ran it (-1: unknown).
+        shift: parameters the env shift applied, or None.
+        attempts: how many times the episode was started.
+        mesh_detail: render detail of the frames (``"full"`` or ``"faces<=N"``).
+        crashed: no outcome (a non-empty ``error``, or ``crashed`` true in the input): left out of success rates.
+        plan_index: the episode's index in the closed-loop callback's plan (None outside the callback).
+        global_step: the training step that was evaluated (None outside the callback).
+        epoch: the training epoch that was evaluated (None outside the callback).
+        extra: every other field of the input, kept and written back as it was.
+
+    Example:
+        >>> r = EpisodeRecord.coerce({"suite": "a", "task_id": 3, "success": 1, "error": None, "reward": 0.5})
+        >>> r.condition, r.success, r.crashed, r.error, r.extra
+        ('clean', True, False, '', {'reward': 0.5})
+        >>> EpisodeRecord.from_json(r.to_json()) == r
+        True
+    """
+
+    suite: str
+    task_id: int | None = None
+    init_state: int | None = None
+    condition: str = "clean"
+    seed: int | None = None
+    severity: int | None = None
+    success: bool = False
+    steps: int | None = None
+    wall_s: float | None = None
+    error: str = ""
+    instruction: str = ""
+    video_path: str = ""
+    worker: int = -1
+    shift: Mapping[str, Any] | None = None
+    attempts: int = 1
+    mesh_detail: str = "full"
+    crashed: bool = False
+    plan_index: int | None = None
+    global_step: int | None = None
+    epoch: int | None = None
+    extra: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], *, where: str = "record") -> EpisodeRecord:
+        """A record from its flat dict form (a nested ``spec`` is merged in, unknown fields go to :attr:`extra`).
+
+        Raises:
+            ValueError: ``suite`` is missing, ``success`` is missing from an episode that did not crash, or a field
+                has the wrong type (the message starts with ``where`` and names the field).
+        """
+        d = _fields_of(d, where)
+        missing = [k for k in ("suite",) if d.get(k) is None]
+        error = d.get("error")
+        crashed = bool(error) or bool(d.get("crashed", False))
+        if "success" not in d and not crashed:
+            missing.append("success")
+        if missing:
+            raise ValueError(
+                f"{where}: expected an episode record with field(s) {missing} (an episode's 'suite' and, unless it "
+                f"has an 'error', its 'success'), got fields {sorted(d)}"
+            )
+
+        def opt_int(name: str) -> int | None:
+            return _opt_int(d.get(name), name, where)
+
+        def text(name: str) -> str:
+            v = d.get(name)
+            return "" if v is None else str(v)
+
+        shift = d.get("shift")
+        if shift is not None and not isinstance(shift, Mapping):
+            raise ValueError(f"{where}: expected 'shift' to be a mapping or None, got {shift!r}")
+        names = {f.name for f in dataclasses.fields(cls)} - {"extra"}
+        extra = {**dict(d.get("extra") or {}), **{k: v for k, v in d.items() if k not in names and k != "extra"}}
+        worker, attempts = opt_int("worker"), opt_int("attempts")
+        return cls(
+            suite=str(d["suite"]),
+            task_id=opt_int("task_id"),
+            init_state=opt_int("init_state"),
+            condition=str(d.get("condition") or "clean"),
+            seed=opt_int("seed"),
+            severity=opt_int("severity"),
+            success=bool(d.get("success", False)) and not crashed,
+            steps=opt_int("steps"),
+            wall_s=_opt_float(d.get("wall_s"), "wall_s", where),
+            error=text("error"),
+            instruction=text("instruction"),
+            video_path=text("video_path"),
+            worker=-1 if worker is None else worker,
+            shift=None if shift is None else dict(shift),
+            attempts=1 if attempts is None else attempts,
+            mesh_detail=str(d.get("mesh_detail") or "full"),
+            crashed=crashed,
+            plan_index=opt_int("plan_index"),
+            global_step=opt_int("global_step"),
+            epoch=opt_int("epoch"),
+            extra=extra,
+        )
+
+    @classmethod
+    def coerce(cls, result: Any, *, where: str = "result") -> EpisodeRecord:
+        """``result`` as a record: a record as it is, an ``EpisodeResult``, a mapping or an object read with
+        :meth:`from_dict`.
+
+        Raises:
+            TypeError: ``result`` is none of these.
+            ValueError: as :meth:`from_dict`.
+        """
+        return result if isinstance(result, EpisodeRecord) else cls.from_dict(_fields_of(result, where), where=where)
+
+    @classmethod
+    def from_result(cls, result: Any, spec: Any = None, *, where: str = "result", **context: Any) -> EpisodeRecord:
+        """The record of an episode that ``spec`` planned and a runner reported as ``result``.
+
+        The spec's fields come first, the result's override them, the spec's ``suite`` and ``condition`` win (the
+        plan says what was evaluated), then ``context`` (e.g. ``plan_index``, ``global_step``, ``epoch``).
+        """
+        d = _fields_of(result, where)
+        if spec is not None:
+            planned = _fields_of(spec, f"{where} (spec)")
+            d = {**planned, **d, "suite": planned.get("suite"), "condition": planned.get("condition", "clean")}
+        return cls.from_dict({**d, **context}, where=where)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The flat form: the fields in order (:attr:`extra` spread after them)."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "extra"}
+        out["shift"] = None if self.shift is None else dict(self.shift)
+        return {**out, **{k: v for k, v in self.extra.items() if k not in out}}
+
+    def to_json(self) -> str:
+        """One JSON line (non-finite numbers written as null)."""
+        return json.dumps(json_ready(self.to_dict()))
+
+    @classmethod
+    def from_json(cls, line: str, *, where: str = "record") -> EpisodeRecord:
+        """The record of one JSON line (:meth:`to_json`).
+
+        Raises:
+            ValueError: the line is not a JSON object, or as :meth:`from_dict`.
+        """
+        obj = json.loads(line)
+        if not isinstance(obj, dict):
+            raise ValueError(f"{where}: expected a JSON object, got {type(obj).__name__}")
+        return cls.from_dict(obj, where=where)
+
+
+def json_ready(x: Any) -> Any:
+    """A JSON-serialisable copy of ``x``: mappings, sequences, numbers and strings; non-finite floats become None,
+    numpy/torch scalars and arrays their Python values, other objects their ``str``."""
+    if isinstance(x, Mapping):
+        return {str(k): json_ready(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_ready(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, (str, int, float, bool)) or x is None:
+        return x
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return json_ready(dataclasses.asdict(x))
+    if callable(getattr(x, "item", None)) and getattr(x, "ndim", 0) == 0:
+        return json_ready(x.item())
+    if callable(getattr(x, "tolist", None)):
+        return json_ready(x.tolist())
+    return str(x)
+
+
+def as_records(results: Iterable[Any], where: str = "results") -> list[EpisodeRecord]:
+    """:meth:`EpisodeRecord.coerce` of every result (errors name ``where[i]``)."""
+    return [EpisodeRecord.coerce(r, where=f"{where}[{i}]") for i, r in enumerate(results)]
 
 
 def episode_crashed(result: Any) -> bool:
-    """Whether an episode result records a crash (a non-empty ``error`` field, or ``crashed`` true)."""
-    return bool(_get(result, "error")) or bool(_get(result, "crashed", False))
+    """Whether an episode result records a crash (a non-empty ``error``, or ``crashed`` true)."""
+    return EpisodeRecord.coerce(result).crashed
 
 
 def episode_success(result: Any) -> bool:
-    """Success of one episode result (a mapping or an object, e.g. ``EpisodeResult``); a crash is a failure."""
-    if episode_crashed(result):
-        return False
-    return bool(_get(result, "success", False))
+    """Success of one episode result (a record, an ``EpisodeResult`` or a mapping); a crash is a failure."""
+    return EpisodeRecord.coerce(result).success
 
 
 def episode_record(result: Any) -> dict[str, Any]:
-    """A plain dict of an episode result (mapping, dataclass, object with ``to_dict`` or ``__dict__``)."""
-    if isinstance(result, Mapping):
-        return dict(result)
-    if dataclasses.is_dataclass(result) and not isinstance(result, type):
-        return dataclasses.asdict(result)
-    if hasattr(result, "to_dict"):
-        return dict(result.to_dict())
-    return dict(vars(result))
+    """The flat dict of an episode result (:meth:`EpisodeRecord.to_dict` of :meth:`EpisodeRecord.coerce`)."""
+    return EpisodeRecord.coerce(result).to_dict()
 
 
 def success_counts(results: Iterable[Any]) -> dict[tuple[str, str], tuple[int, int, int]]:
     """Count episodes per ``(condition, suite)``: ``(successes, episodes, crashed)``.
 
-    Results are ``EpisodeResult`` objects or their dict/JSONL form; ``condition`` and ``suite`` are read
-    from the result or its ``spec``. A crashed episode (one with an ``error``) is never a success;
+    Results are :class:`EpisodeRecord` objects, ``EpisodeResult`` objects or their dict/JSONL form (read once with
+    :meth:`EpisodeRecord.coerce`). A crashed episode (one with an ``error``) is never a success;
     ``episodes - crashed`` is the number of *completed* episodes (see :class:`SuccessStat`).
 
     Raises:
-        ValueError: a result has no ``suite`` or ``condition``.
+        ValueError: a result has no ``suite`` (or no ``success`` and no ``error``); the message names it.
     """
     counts: dict[tuple[str, str], list[int]] = {}
-    for i, r in enumerate(results):
-        suite, cond = _get(r, "suite"), _get(r, "condition", "clean")
-        if suite is None or cond is None:
-            raise ValueError(f"results[{i}]: expected fields 'suite' and 'condition', got {episode_record(r)!r}")
-        c = counts.setdefault((str(cond), str(suite)), [0, 0, 0])
-        c[0] += int(episode_success(r))
+    for r in as_records(results):
+        c = counts.setdefault((r.condition, r.suite), [0, 0, 0])
+        c[0] += int(r.success)
         c[1] += 1
-        c[2] += int(episode_crashed(r))
+        c[2] += int(r.crashed)
     return {k: (v[0], v[1], v[2]) for k, v in counts.items()}
 
 
@@ -230,11 +442,10 @@ def paired_blackout_successes(results: Iterable[Any]) -> tuple[list[bool], list[
     conditions are kept (in sorted episode order), ready for :func:`collapse_index_interval`.
     """
     by_cond: dict[str, dict[tuple[Any, ...], bool]] = {"clean": {}, "blackout_third": {}, "blackout_wrist": {}}
-    for r in results:
-        cond = _get(r, "condition", "clean")
-        if cond in by_cond and not episode_crashed(r):
-            key = tuple(str(_get(r, k)) for k in ("suite", "task_id", "init_state", "seed"))
-            by_cond[cond][key] = episode_success(r)
+    for r in as_records(results):
+        if r.condition in by_cond and not r.crashed:
+            key = tuple(str(v) for v in (r.suite, r.task_id, r.init_state, r.seed))
+            by_cond[r.condition][key] = r.success
     keys = sorted(set(by_cond["clean"]) & set(by_cond["blackout_third"]) & set(by_cond["blackout_wrist"]))
     c, t, w = ([by_cond[n][k] for k in keys] for n in ("clean", "blackout_third", "blackout_wrist"))
     return c, t, w
@@ -317,175 +528,3 @@ def wilson_interval(successes: int | float, n: int | float, confidence: float = 
 
     ci = binomtest(int(k), int(m)).proportion_ci(confidence_level=float(confidence), method="wilson")
     return float(ci.low), float(ci.high)
-
-
-def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> dict[str, float]:
-    """Exact McNemar test of two policies' successes on the same episodes (paired by position).
-
-    Only discordant episodes carry information: ``b01`` (a failed, b succeeded) and ``b10`` (a succeeded, b
-    failed); under the null both are equally likely, so the two-sided p-value is the exact binomial test of
-    ``b10`` out of ``b01 + b10`` at 1/2 (``scipy.stats.binomtest``). p is 1 when there is no discordant pair.
-
-    Raises:
-        ValueError: the sequences differ in length or are empty.
-
-    Example:
-        >>> r = mcnemar_exact([1] * 10 + [0] * 10, [1] * 10 + [1] * 10)
-        >>> r["b01"], r["b10"], round(r["p_value"], 5)
-        (10.0, 0.0, 0.00195)
-    """
-    if len(a) != len(b) or len(a) == 0:
-        raise ValueError(f"a, b: expected two non-empty paired sequences of equal length, got {len(a)} and {len(b)}")
-    b01 = sum(1 for x, y in zip(a, b, strict=True) if not x and y)
-    b10 = sum(1 for x, y in zip(a, b, strict=True) if x and not y)
-    if b01 + b10 == 0:
-        p = 1.0
-    else:
-        from scipy.stats import binomtest
-
-        p = float(binomtest(b10, b01 + b10, 0.5).pvalue)
-    return {"n": float(len(a)), "b01": float(b01), "b10": float(b10), "p_value": p}
-
-
-def clustered_paired_test(
-    a: Sequence[bool],
-    b: Sequence[bool],
-    clusters: Sequence[Any],
-    *,
-    confidence: float = 0.95,
-    resamples: int = 100_000,
-    seed: int = 0,
-) -> dict[str, float]:
-    """Two policies' successes on the same episodes when the episodes come in clusters that are not independent.
-
-    A pooled cell such as LIBERO-Plus Total runs every start state under each of the seven shifts, so its
-    episodes share start states and :func:`mcnemar_exact`, which counts each one as independent, is optimistic.
-    Here the start state (any hashable cluster label) is the unit: with ``d_c`` = successes of ``a`` minus those
-    of ``b`` in cluster ``c``, the two policies being exchangeable on every cluster makes the sign of each
-    ``d_c`` a fair coin, which gives a two-sided sign-flip permutation test of ``sum(d_c)``
-    (``scipy.stats.permutation_test``, ``permutation_type="samples"``: exact when the clusters with ``d_c != 0``
-    have at most ``resamples`` sign patterns, else that many Monte Carlo draws). The interval is a percentile
-    bootstrap over clusters of the pooled rate difference (``scipy.stats.bootstrap``, paired). With one episode
-    per cluster the test is the exact McNemar test.
-
-    Args:
-        a: successes of the first policy (the run), one per episode.
-        b: successes of the second (the baseline) on the same episodes, in the same order.
-        clusters: each episode's cluster label (e.g. ``(suite, task_id, init_state)``).
-        confidence: of the interval.
-        resamples: permutation draws (when not exact) and bootstrap resamples.
-        seed: of both.
-
-    Returns:
-        ``{"n", "clusters", "diff", "lo", "hi", "p_value"}``: episodes, clusters, pooled rate of ``a`` minus that
-        of ``b``, its interval, the two-sided p-value (1 when no cluster differs).
-
-    Raises:
-        ValueError: the sequences are empty or differ in length, ``confidence`` is not in (0, 1), ``resamples``
-            is below 1.
-
-    Example:
-        >>> r = clustered_paired_test([1, 1, 1, 0, 1, 1], [0, 0, 1, 0, 0, 1], ["s1", "s1", "s2", "s2", "s3", "s3"])
-        >>> r["clusters"], r["diff"], r["p_value"]  # d = (2, 0, 1): sign patterns as extreme as +3: +-3 of 4
-        (3.0, 0.5, 0.5)
-    """
-    if len(a) != len(b) or len(a) != len(clusters) or len(a) == 0:
-        raise ValueError(
-            f"a, b, clusters: expected three non-empty sequences of equal length, got {len(a)}, {len(b)} and "
-            f"{len(clusters)}"
-        )
-    if not 0.0 < float(confidence) < 1.0:
-        raise ValueError(f"confidence: expected a value in (0, 1), got {confidence!r}")
-    if not isinstance(resamples, int) or isinstance(resamples, bool) or resamples < 1:
-        raise ValueError(f"resamples: expected an int >= 1, got {resamples!r}")
-    import numpy as np
-    from scipy.stats import bootstrap, permutation_test
-
-    index: dict[Any, int] = {}
-    labels = np.array([index.setdefault(c, len(index)) for c in clusters])
-    diff = np.bincount(labels, weights=np.asarray(a, float) - np.asarray(b, float), minlength=len(index))
-    size = np.bincount(labels, minlength=len(index)).astype(float)
-    out = {"n": float(len(a)), "clusters": float(len(index)), "diff": float(diff.sum() / size.sum())}
-    differing = diff[diff != 0]
-    if differing.size == 0:
-        return {**out, "lo": 0.0, "hi": 0.0, "p_value": 1.0}
-    rng = np.random.default_rng(seed)
-    if differing.size == 1:  # +d and -d are equally extreme (scipy needs two observations)
-        p = 1.0
-    else:
-        p = permutation_test(
-            (differing,),
-            lambda d, axis: d.sum(axis=axis),
-            permutation_type="samples",
-            vectorized=True,
-            n_resamples=resamples,
-            rng=rng,
-        ).pvalue
-    if len(index) == 1:  # one cluster: nothing to resample
-        lo = hi = out["diff"]
-    else:
-        ci = bootstrap(
-            (diff, size),
-            lambda d, m, axis: d.sum(axis=axis) / m.sum(axis=axis),
-            paired=True,
-            vectorized=True,
-            n_resamples=resamples,
-            confidence_level=float(confidence),
-            method="percentile",
-            rng=rng,
-        ).confidence_interval
-        lo, hi = float(ci.low), float(ci.high)
-    return {**out, "lo": lo, "hi": hi, "p_value": min(1.0, float(p))}
-
-
-def across_seeds_test(diffs: Sequence[float], *, confidence: float = 0.95) -> dict[str, float]:
-    """Whether a training procedure beats another over training seeds, from one paired difference per seed.
-
-    :func:`mcnemar_exact` and :func:`clustered_paired_test` compare two *trained policies* on the same
-    episodes; whether the *procedure* (e.g. View Swap vs plain SFT) helps is a question over trainings, and two
-    seeds of one procedure can differ by more than the procedures do. Here each seed's difference (that seed's
-    method run minus the same seed's baseline, on the same episodes) is one observation: the mean, its
-    Student-t interval and the one-sample t-test of mean 0 (``scipy.stats.ttest_1samp``, ``n - 1`` degrees of
-    freedom), and how many seeds went each way. With 3 seeds the interval is wide by construction (t = 4.30 at
-    95 %), which is the honest width: the episodes' own noise sits inside each difference as well.
-
-    Args:
-        diffs: one difference per seed (any scale, e.g. success-rate differences as fractions).
-        confidence: of the interval.
-
-    Returns:
-        ``{"seeds", "mean", "lo", "hi", "p_value", "up", "down"}``: the count, the mean difference, its
-        interval and the two-sided p-value (all nan with one seed, and ``lo = hi = mean`` with p nan when every
-        seed gave the same difference: no spread to test against), the seeds above and below 0.
-
-    Raises:
-        ValueError: ``diffs`` is empty or holds a non-finite value, ``confidence`` is not in (0, 1).
-
-    Example:
-        >>> r = across_seeds_test([0.10, 0.02, 0.06])
-        >>> round(r["mean"], 3), round(r["lo"], 3), round(r["hi"], 3), r["up"]
-        (0.06, -0.039, 0.159, 3.0)
-    """
-    values = [float(d) for d in diffs]
-    if not values:
-        raise ValueError("diffs: expected one difference per seed, got none")
-    if not all(math.isfinite(v) for v in values):
-        raise ValueError(f"diffs: expected finite numbers, got {values}")
-    if not 0.0 < float(confidence) < 1.0:
-        raise ValueError(f"confidence: expected a value in (0, 1), got {confidence!r}")
-    mean = sum(values) / len(values)
-    out = {
-        "seeds": float(len(values)),
-        "mean": mean,
-        "up": float(sum(v > 0 for v in values)),
-        "down": float(sum(v < 0 for v in values)),
-    }
-    if len(values) == 1:
-        return {**out, "lo": math.nan, "hi": math.nan, "p_value": math.nan}
-    if max(values) == min(values):
-        return {**out, "lo": mean, "hi": mean, "p_value": math.nan}
-    from scipy.stats import ttest_1samp
-
-    res = ttest_1samp(values, 0.0)
-    ci = res.confidence_interval(float(confidence))
-    return {**out, "lo": float(ci.low), "hi": float(ci.high), "p_value": float(res.pvalue)}

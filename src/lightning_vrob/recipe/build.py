@@ -479,6 +479,8 @@ def build_callbacks(
                         conditions=rollout.final_conditions,
                         every_n_steps=train.max_steps,
                         dirpath=run_dir / "closed_loop_final",
+                        # both evaluate at the last step: its keys go under val/rollout/final/..., val/view/final/...
+                        name="final",
                         **common,
                     )
                 )

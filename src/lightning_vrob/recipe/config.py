@@ -313,7 +313,8 @@ class RolloutConfig:
             from these.
         conditions: conditions evaluated at every rollout validation (``clean``, the 7 shift axes, view
             interventions ``blackout_<v>``, ``gray_<v>``, ``blur_<v>_<s>``).
-        final_conditions: extra conditions evaluated once, at the last step (e.g. blur, shift axes).
+        final_conditions: extra conditions evaluated once, at the last step (e.g. blur, shift axes), by a second
+            evaluator named ``final`` (its metrics: ``val/rollout/final/<condition>/success``).
         severity: shift severity 1-5 of the shift axes (null: the runner's default, 3).
         num_workers: simulator subprocesses.
         frame_size: rendered frame size fed to the policy.

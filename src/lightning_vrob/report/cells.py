@@ -20,6 +20,7 @@ import pandas as pd
 
 from lightning_vrob.metrics import (
     POOLED,
+    EpisodeRecord,
     SuccessStat,
     clustered_paired_test,
     collapse_index,
@@ -68,12 +69,12 @@ class CollapseCell:
 _FIELDS = ["suite", "task_id", "init_state", "seed", "severity", "condition", "success", "crashed"]
 
 
-def _records(df: pd.DataFrame) -> list[dict[str, Any]]:
-    """The rows as the episode records :mod:`lightning_vrob.metrics` reads (nan fields as None)."""
+def _records(df: pd.DataFrame) -> list[EpisodeRecord]:
+    """The rows as the episode records :mod:`lightning_vrob.metrics` counts (nan fields as None)."""
     if df.empty:
         return []
     sel = df[_FIELDS].astype(object)
-    return sel.where(sel.notna(), None).to_dict("records")
+    return [EpisodeRecord.from_dict(r, where="rollouts") for r in sel.where(sel.notna(), None).to_dict("records")]
 
 
 def pooled_cell(df: pd.DataFrame, conditions: Sequence[str]) -> SuccessStat:

@@ -29,7 +29,7 @@ from typing import Any
 
 import pandas as pd
 
-from lightning_vrob.metrics import episode_crashed
+from lightning_vrob.metrics import EpisodeRecord
 
 __all__ = ["ROLLOUT_FIELDS", "RunData", "load_run", "load_runs", "read_rollouts_jsonl"]
 
@@ -212,13 +212,15 @@ def read_rollouts_jsonl(path: str | Path) -> tuple[list[dict[str, Any]], list[st
 def _rollout_frame(records: list[dict[str, Any]]) -> pd.DataFrame:
     rows = []
     for r in records:
+        # read once as the metrics' record (crashed and success as they count them); a record without a suite is
+        # read as suite "", success and the step leniently
+        suite = "" if r.get("suite") is None else str(r["suite"])
+        where = f"{r.get('_file')}: line {r.get('_line')}"
+        lenient = {"suite": suite, "success": _as_bool(r.get("success")), "global_step": _as_step(r.get("global_step"))}
+        rec = EpisodeRecord.from_dict({**r, **lenient}, where=where)
         row = {k: r.get(k) for k in ROLLOUT_FIELDS}
-        row["crashed"] = episode_crashed(r)
-        row["success"] = _as_bool(r.get("success")) and not row["crashed"]
-        row["condition"] = str(r["condition"])
-        row["suite"] = "" if r.get("suite") is None else str(r["suite"])
-        row["global_step"] = _as_step(r.get("global_step"))
-        row["file"] = r.get("_file")
+        row.update(crashed=rec.crashed, success=rec.success, condition=rec.condition, suite=rec.suite)
+        row["global_step"], row["file"] = rec.global_step, r.get("_file")
         rows.append(row)
     df = pd.DataFrame(rows, columns=[*ROLLOUT_FIELDS, "crashed", "file"])
     df["global_step"] = pd.array(df["global_step"].tolist(), dtype="Int64")

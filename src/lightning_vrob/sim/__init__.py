@@ -10,15 +10,14 @@ built, and ``MUJOCO_GL`` is set to a headless backend (``egl``, else ``osmesa``)
 - :func:`run_episodes` / :class:`EpisodeSpec` / :class:`EpisodeResult`: closed-loop evaluation in subprocess
   workers with batched policy calls, JSONL results, resume, crash recovery and videos.
 - ``lightning_vrob.sim.shifts``: the seven env-shift axes, one module each, registered per axis (``make_shift``);
-  their names (``SHIFT_CONDITIONS``) and the suites (``LIBERO_SUITES``) come from :mod:`lightning_vrob.conditions`.
+  their names (``SHIFT_AXES``) and the suites (``LIBERO_SUITES``: the paper's four, ``ALL_LIBERO_SUITES``: with
+  ``libero_90``) are owned by :mod:`lightning_vrob.conditions` (the suite names are re-exported here).
 - ``lightning_vrob.sim.tasks`` (task table), ``sim.liberoplus`` (LIBERO-Plus task lister and asset auditor),
   ``sim.bddl`` (the BDDL ``:language`` reader, stdlib only), ``sim._mujoco`` (rotation / model helpers and the
   one model-edit undo snapshot).
 """
 
-# condition and suite names have one owner, lightning_vrob.conditions; these are their old public names here
-from lightning_vrob.conditions import ALL_LIBERO_SUITES as LIBERO_SUITES
-from lightning_vrob.conditions import SHIFT_AXES as SHIFT_CONDITIONS
+from lightning_vrob.conditions import ALL_LIBERO_SUITES, LIBERO_SUITES
 from lightning_vrob.sim.envs import (
     DEFAULT_CAMERAS,
     NUM_WAIT_STEPS,
@@ -53,10 +52,10 @@ from lightning_vrob.sim.rollout import (
 )
 
 __all__ = [
+    "ALL_LIBERO_SUITES",
     "DEFAULT_CAMERAS",
     "LIBERO_SUITES",
     "NUM_WAIT_STEPS",
-    "SHIFT_CONDITIONS",
     "SUITE_MAX_STEPS",
     "WAIT_ACTION",
     "ChunkedEpisodeEnv",

@@ -45,8 +45,7 @@ import numpy as np
 from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import ALL_LIBERO_SUITES
 from lightning_vrob.sim._lod import MeshDetailReport, mesh_detail_tag, parse_mesh_detail, reduce_visual_meshes
-from lightning_vrob.sim._mujoco import ModelSnapshot, model_snapshot
-from lightning_vrob.sim._mujoco import quat_xyzw_to_axis_angle as quat_to_axis_angle  # public name, kept
+from lightning_vrob.sim._mujoco import ModelSnapshot, model_snapshot, quat_xyzw_to_axis_angle
 from lightning_vrob.sim._physics import single_forward_step
 from lightning_vrob.sim._render import (
     attach_offscreen_renderer,
@@ -75,7 +74,6 @@ from lightning_vrob.sim.tasks import (  # the task table, re-exported under this
 __all__ = [
     "ACTION_DIM",
     "DEFAULT_CAMERAS",
-    "LIBERO_SUITES",
     "NUM_WAIT_STEPS",
     "PROPRIO_DIM",
     "SUITE_MAX_STEPS",
@@ -87,18 +85,12 @@ __all__ = [
     "libero_init_states",
     "libero_task_info",
     "make_env",
-    "make_libero_env",
     "num_tasks",
-    "quat_to_axis_angle",
     "register_suite",
     "task_info",
 ]
 
 ensure_gl_backend()
-
-LIBERO_SUITES: tuple[str, ...] = ALL_LIBERO_SUITES
-"""LIBERO suites the adapter builds: :data:`lightning_vrob.conditions.ALL_LIBERO_SUITES` (the paper's four plus
-``libero_90``), under this module's old public name."""
 
 NUM_WAIT_STEPS: int = 10
 """No-op steps after every reset so that dropped objects settle (the conventional LIBERO protocol)."""
@@ -531,7 +523,7 @@ class SimEnv:
         """ee position (3) + ee axis-angle (3) + gripper qpos (2), float32 (docs/INTERFACES.md)."""
         o = self._last_obs if obs is None else obs
         return np.concatenate(
-            [o["robot0_eef_pos"], quat_to_axis_angle(o["robot0_eef_quat"]), o["robot0_gripper_qpos"]]
+            [o["robot0_eef_pos"], quat_xyzw_to_axis_angle(o["robot0_eef_quat"]), o["robot0_gripper_qpos"]]
         ).astype(np.float32)
 
     def get_state(self) -> np.ndarray:
@@ -615,7 +607,7 @@ def make_env(
         return env
     if not isinstance(suite, str) or not suite.startswith("libero"):
         raise ValueError(
-            f"suite: expected a LIBERO suite {LIBERO_SUITES} or a registered one {registered_suites()}, got {suite!r}"
+            f"suite: expected a LIBERO suite {ALL_LIBERO_SUITES} or a registered one {registered_suites()}, got {suite!r}"
         )
     info = libero_task_info(suite, task_id)
     init_states = libero_init_states(suite, task_id)
@@ -640,7 +632,3 @@ def make_env(
         return wrapper.env
 
     return SimEnv(build, info, init_states=init_states, hard_reset=hard_reset, mesh_detail=mesh_detail, **frames)
-
-
-make_libero_env = make_env
-"""The name :func:`make_env` had before :func:`register_suite` existed (LIBERO tasks are built the same way)."""

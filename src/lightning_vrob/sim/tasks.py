@@ -17,11 +17,12 @@ import io
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
 from lightning_vrob._checks import is_int
+from lightning_vrob._registry import NameRegistry
 from lightning_vrob.conditions import ALL_LIBERO_SUITES
 from lightning_vrob.sim._render import ensure_gl_backend, patch_render_context_free
 
@@ -136,32 +137,45 @@ def libero_init_states(suite: str, task_id: int) -> np.ndarray:
 
 def num_tasks(suite: str) -> int:
     """Number of tasks in a suite (LIBERO or registered)."""
-    if suite in _SUITE_FACTORIES:
-        return _SUITE_FACTORIES[suite][1]
+    if suite in _SUITES:
+        return _SUITES.get(suite, "suite").num_tasks
     return int(_libero_benchmark(suite).get_num_tasks())
 
 
 def task_info(suite: str, task_id: int) -> TaskInfo:
     """Describe a task of a LIBERO suite or of a suite registered with :func:`register_suite`."""
-    if suite in _SUITE_FACTORIES:
-        factory, n, describe = _SUITE_FACTORIES[suite]
-        task_id = _check_task_id(suite, task_id, n)
-        return describe(task_id)
+    if suite in _SUITES:
+        entry = _SUITES.get(suite, "suite")
+        return entry.describe(_check_task_id(suite, task_id, entry.num_tasks))
     return libero_task_info(suite, task_id)
 
 
 SuiteFactory = Callable[..., "SimEnv"]
-_SUITE_FACTORIES: dict[str, tuple[SuiteFactory, int, Callable[[int], TaskInfo]]] = {}
+
+
+class _Suite(NamedTuple):
+    factory: SuiteFactory
+    num_tasks: int
+    describe: Callable[[int], TaskInfo]
+
+
+_SUITES: NameRegistry[_Suite] = NameRegistry("register_suite", "a suite", callable_values=False)
 
 
 def register_suite(name: str, factory: SuiteFactory, *, num_tasks: int, describe: Callable[[int], TaskInfo]) -> None:
     """Make :func:`make_env` (and so the rollout runner) build envs of another suite.
+
+    Registering a name again replaces its suite (a worker process or a test registers its suite anew).
 
     Args:
         name: suite name used in ``EpisodeSpec.suite``.
         factory: ``factory(task_id, *, image_size, cameras, fast_render, wait_steps, render) -> SimEnv``.
         num_tasks: number of tasks.
         describe: ``describe(task_id) -> TaskInfo``.
+
+    Raises:
+        ValueError: ``name`` is empty or a built-in LIBERO suite, or ``num_tasks`` is not an int >= 1.
+        TypeError: ``factory`` or ``describe`` is not callable.
 
     Example::
 
@@ -173,18 +187,19 @@ def register_suite(name: str, factory: SuiteFactory, *, num_tasks: int, describe
             describe=lambda task_id: lift,
         )
     """
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"name: expected a non-empty str, got {name!r}")
     if name in ALL_LIBERO_SUITES:
-        raise ValueError(f"name: {name!r} is a built-in LIBERO suite")
+        raise ValueError(f"name: expected a suite name that is not a built-in LIBERO suite, got {name!r}")
     if not is_int(num_tasks, 1):
         raise ValueError(f"num_tasks: expected an int >= 1, got {num_tasks!r}")
-    _SUITE_FACTORIES[name] = (factory, num_tasks, describe)
+    for arg, fn in (("factory", factory), ("describe", describe)):
+        if not callable(fn):
+            raise TypeError(f"{arg}: expected a callable, got {fn!r}")
+    _SUITES.register(name, _Suite(factory, int(num_tasks), describe), replace=True)
 
 
 def registered_suites() -> list[str]:
     """Names of the suites added with :func:`register_suite`, sorted."""
-    return sorted(_SUITE_FACTORIES)
+    return sorted(_SUITES.names())
 
 
 def suite_factory(suite: str, task_id: int) -> SuiteFactory | None:
@@ -193,8 +208,8 @@ def suite_factory(suite: str, task_id: int) -> SuiteFactory | None:
     Raises:
         ValueError: ``task_id`` out of range for the registered suite.
     """
-    if suite not in _SUITE_FACTORIES:
+    if suite not in _SUITES:
         return None
-    factory, n, _ = _SUITE_FACTORIES[suite]
-    _check_task_id(suite, task_id, n)
-    return factory
+    entry = _SUITES.get(suite, "suite")
+    _check_task_id(suite, task_id, entry.num_tasks)
+    return entry.factory

@@ -55,7 +55,6 @@ from __future__ import annotations
 
 import importlib.util
 
-from lightning_vrob.conditions import SHIFT_AXES as SHIFT_CONDITIONS  # re-export: ``sim.SHIFT_CONDITIONS``
 from lightning_vrob.sim.rollout.env import DEFAULT_ACTION_HORIZON, RESET_MODES, ChunkedEpisodeEnv
 from lightning_vrob.sim.rollout.records import (
     EpisodeKey,
@@ -100,7 +99,6 @@ def check_sim_stack(purpose: str = "closed-loop rollouts") -> None:
 __all__ = [
     "DEFAULT_ACTION_HORIZON",
     "RESET_MODES",
-    "SHIFT_CONDITIONS",
     "SIM_MODULES",
     "ChunkedEpisodeEnv",
     "EpisodeKey",

@@ -52,6 +52,19 @@ class EpisodeSpec:
             raise ValueError(f"severity: expected None or an int in 1..5, got {self.severity!r}")
         parse_condition(self.condition)
 
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], *, where: str = "spec") -> EpisodeSpec:
+        """The spec of a mapping with its fields (other keys, e.g. a record's outcome, are ignored).
+
+        Raises:
+            ValueError: ``suite``, ``task_id`` or ``init_state`` is missing (named), or a field is invalid.
+        """
+        missing = [k for k in ("suite", "task_id", "init_state") if d.get(k) is None]
+        if missing:
+            raise ValueError(f"{where}: expected the EpisodeSpec fields {missing}, got keys {sorted(d)}")
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names and not (k in ("condition", "seed") and v is None)})
+
     @property
     def key(self) -> str:
         """Unique id used to skip finished episodes on a rerun."""
@@ -159,26 +172,18 @@ def _json_default(o: Any) -> Any:
 
 
 def episode_key(obj: Any) -> EpisodeKey:
-    """The :data:`EpisodeKey` of an :class:`EpisodeSpec`, an :class:`EpisodeResult` or their dict form."""
-
-    def get(name: str, default: Any = None) -> Any:
-        if isinstance(obj, Mapping):
-            if name in obj:
-                return obj[name]
-            spec = obj.get("spec")
-            return get_from(spec, name, default) if spec is not None else default
-        return getattr(obj, name, default)
-
-    def get_from(spec: Any, name: str, default: Any) -> Any:
-        return spec.get(name, default) if isinstance(spec, Mapping) else getattr(spec, name, default)
-
-    sev = get("severity")
+    """The :data:`EpisodeKey` of an :class:`EpisodeSpec`, an :class:`EpisodeResult` or a
+    :class:`~lightning_vrob.metrics.EpisodeRecord` (their fields as attributes; a record's unknown ``task_id`` and
+    ``init_state`` read as -1, its unknown ``seed`` as 0); a mapping is read with :meth:`EpisodeSpec.from_dict`."""
+    if isinstance(obj, Mapping):
+        obj = EpisodeSpec.from_dict(obj)
+    sev = obj.severity
     return (
-        str(get("suite")),
-        int(get("task_id", -1)),
-        int(get("init_state", -1)),
-        str(get("condition", "clean")),
-        int(get("seed", 0)),
+        str(obj.suite),
+        -1 if obj.task_id is None else int(obj.task_id),
+        -1 if obj.init_state is None else int(obj.init_state),
+        str(obj.condition),
+        0 if obj.seed is None else int(obj.seed),
         None if sev is None else int(sev),
     )
 

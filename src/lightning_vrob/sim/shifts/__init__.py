@@ -16,8 +16,7 @@ layout     object xy / yaw jitter with collision-checked placement and settling 
 
 Each class registers its axis with ``@register_shift``; :func:`make_shift` builds one by condition name. The
 condition names are owned by :mod:`lightning_vrob.conditions` (``SHIFT_AXES``). The official LIBERO-Plus task
-files are read by :mod:`lightning_vrob.sim.liberoplus` and BDDL fields by :mod:`lightning_vrob.sim.bddl` (both
-re-exported here under their old names).
+files are read by :mod:`lightning_vrob.sim.liberoplus` and BDDL fields by :mod:`lightning_vrob.sim.bddl`.
 
 Example:
     >>> shift = make_shift("language", severity=2, seed=0)
@@ -25,17 +24,6 @@ Example:
     True
 """
 
-from lightning_vrob.conditions import SHIFT_AXES as SHIFT_CONDITIONS  # re-export: the old public name
-from lightning_vrob.sim.bddl import parse_bddl_language, read_bddl_language
-from lightning_vrob.sim.liberoplus import (
-    LIBERO_PLUS_SUITES,
-    AxisAssetReport,
-    LiberoPlusTask,
-    liberoplus_axis,
-    liberoplus_missing_assets,
-    liberoplus_root,
-    liberoplus_tasks,
-)
 from lightning_vrob.sim.shifts.background import BACKGROUND_MATERIALS, BACKGROUND_TABLE, BackgroundShift
 from lightning_vrob.sim.shifts.base import (
     SEVERITY_LEVELS,
@@ -61,33 +49,23 @@ __all__ = [
     "CAMERA_TABLE",
     "LANGUAGE_TABLE",
     "LAYOUT_TABLE",
-    "LIBERO_PLUS_SUITES",
     "LIGHT_TABLE",
     "NOISE_KINDS",
     "ROBOT_TABLE",
     "SEVERITY_LEVELS",
-    "SHIFT_CONDITIONS",
     "THIRD_IMAGE_KEY",
     "WRIST_IMAGE_KEY",
-    "AxisAssetReport",
     "BackgroundShift",
     "CameraShift",
     "LanguageShift",
     "LayoutShift",
-    "LiberoPlusTask",
     "LightShift",
     "NoiseShift",
     "RobotInitShift",
     "Shift",
     "apply_sensor_noise",
-    "liberoplus_axis",
-    "liberoplus_missing_assets",
-    "liberoplus_root",
-    "liberoplus_tasks",
     "make_shift",
     "paraphrase",
-    "parse_bddl_language",
-    "read_bddl_language",
     "refresh_observation",
     "register_shift",
     "registered_shifts",

@@ -30,6 +30,7 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from lightning_vrob._checks import is_int
+from lightning_vrob._registry import NameRegistry
 from lightning_vrob.conditions import SHIFT_AXES
 from lightning_vrob.sim._mujoco import model_snapshot, restore_snapshot
 
@@ -294,11 +295,13 @@ def reset_controller(robot: Any) -> None:
 
 
 _T = TypeVar("_T", bound=type)
-_REGISTRY: dict[str, type[Shift]] = {}
+_SHIFTS: NameRegistry[type[Shift]] = NameRegistry("register_shift", "a Shift subclass")
 
 
 def register_shift(cls: _T) -> _T:
     """Class decorator: make :func:`make_shift` build ``cls`` for the condition ``cls.name``.
+
+    Registering the same class again is a no-op.
 
     Raises:
         ValueError: ``cls.name`` is not one of :data:`lightning_vrob.conditions.SHIFT_AXES` (add new axes there
@@ -309,15 +312,14 @@ def register_shift(cls: _T) -> _T:
         raise TypeError(f"register_shift: expected a Shift subclass, got {cls!r}")
     if cls.name not in SHIFT_AXES:
         raise ValueError(f"register_shift: {cls.__name__}.name must be one of {list(SHIFT_AXES)}, got {cls.name!r}")
-    if cls.name in _REGISTRY and _REGISTRY[cls.name] is not cls:
-        raise ValueError(f"register_shift: axis {cls.name!r} is already registered by {_REGISTRY[cls.name].__name__}")
-    _REGISTRY[cls.name] = cls
+    _SHIFTS.register(cls.name, cls)
     return cls
 
 
 def registered_shifts() -> dict[str, type[Shift]]:
     """Axis name -> shift class, in :data:`~lightning_vrob.conditions.SHIFT_AXES` order (a copy)."""
-    return {axis: _REGISTRY[axis] for axis in SHIFT_AXES if axis in _REGISTRY}
+    reg = _SHIFTS.copy()
+    return {axis: reg[axis] for axis in SHIFT_AXES if axis in reg}
 
 
 def make_shift(condition: str, severity: int | None = None, seed: int = 0) -> Shift:
@@ -332,12 +334,10 @@ def make_shift(condition: str, severity: int | None = None, seed: int = 0) -> Sh
         The :class:`Shift`.
 
     Raises:
-        ValueError: if ``condition``, ``severity`` or ``seed`` is invalid.
+        ValueError: if ``condition`` (no shift is registered under it), ``severity`` or ``seed`` is invalid.
 
     Example:
         >>> make_shift("camera", severity=3, seed=1)
         CameraShift(severity=3, seed=1)
     """
-    if condition not in _REGISTRY:
-        raise ValueError(f"`condition` must be one of {list(SHIFT_AXES)}, got {condition!r}")
-    return _REGISTRY[condition](severity=severity, seed=seed)
+    return _SHIFTS.get(condition, "condition")(severity=severity, seed=seed)

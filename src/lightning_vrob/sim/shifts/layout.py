@@ -31,7 +31,7 @@ class LayoutShift(Shift):
     makes the object penetrate another body is resampled (``max_tries``, then the object stays put). Then the
     physics runs ``settle_steps`` control periods with the robot held still, so objects come to rest. No distractor
     objects are added: a compiled MuJoCo model cannot gain bodies at runtime; LIBERO-Plus ``_add_`` tasks carry
-    distractors where their assets are installed (see :func:`liberoplus_tasks`).
+    distractors where their assets are installed (see :func:`~lightning_vrob.sim.liberoplus.liberoplus_tasks`).
 
     Args:
         severity: see :class:`Shift`; table :data:`LAYOUT_TABLE`.
