@@ -18,8 +18,8 @@ where each number comes from) built with random weights (the real ones are on th
 
 ``--cpu-full`` is the full-size model where no GPU is: the same build and harness on the CPU in fp32, at batch 2
 (two 224 px views), 1 warm-up cycle + 2 timed steps per variant and policy calls at batch 1 and 2 (1 warm-up call +
-3 timed each) by default. On cores shared with other jobs give ``--threads 1``: on 2 cores, a 2-thread run at load
-2-7 took 4.1x the wall time of a 1-thread run at load 3-4 (``benchmarks/results/cpu_full_size*.json``). Instead of
+3 timed each) by default. On cores shared with other jobs give ``--threads 1`` (on 2 cores a 2-thread run at load 2-7
+took 4.1x the wall time of a 1-thread run at load 3-4; ``benchmarks/results/cpu_full_size.json`` is the latter). Instead of
 GPU memory it reports the process's peak RSS (``ru_maxrss``) after each stage, and it adds a lean checkpoint round
 trip: the trained module's checkpoint is written (its size and time), a fresh module is built from the same seed and
 loaded from it with ``MultiViewVLAModule.load_from_checkpoint``, and the max abs difference of the two modules'
