@@ -5,6 +5,9 @@ A *condition* is what an episode is evaluated under:
 - ``clean``;
 - one of the seven LIBERO-Plus shift axes (:data:`SHIFT_AXES`), applied by the simulator
   (:mod:`lightning_vrob.sim.shifts`);
+- ``liberoplus_<axis>``: the benchmark's own official variants of that axis (one LIBERO-Plus task each, named in
+  the episode's ``variant``; :mod:`lightning_vrob.sim.liberoplus_env`), kept apart from the runtime shifts of the
+  same axis, whose severities and draws are the library's;
 - a *view intervention*, applied to the policy's observation only (:mod:`lightning_vrob.views`):
   ``blackout_<view>`` (the view replaced by zeros), ``gray_<view>`` (the view replaced by its own mean
   colour: no spatial information, but none of the out-of-distribution contrast of a black frame) and
@@ -15,7 +18,7 @@ intervention or axis is one edit in this file (plus its implementation and regis
 
 Example:
     >>> parse_condition("blur_wrist_6")
-    Condition(name='blur_wrist_6', kind='blur', view='wrist', strength=6.0)
+    Condition(name='blur_wrist_6', kind='blur', view='wrist', strength=6.0, axis=None)
     >>> parse_condition("camera").is_shift, parse_condition("gray_third").is_view_intervention
     (True, True)
 """
@@ -30,6 +33,7 @@ from lightning_vrob._checks import is_real
 
 __all__ = [
     "ALL_LIBERO_SUITES",
+    "OFFICIAL_CONDITIONS",
     "DEFAULT_BLUR_STRENGTHS",
     "LIBERO_SUITES",
     "SENSOR_NOISE_KINDS",
@@ -39,6 +43,7 @@ __all__ = [
     "Condition",
     "format_strength",
     "intervention_names",
+    "is_official",
     "is_shift",
     "is_view_intervention",
     "parse_condition",
@@ -51,6 +56,9 @@ VIEW_NAMES: tuple[str, str] = ("third", "wrist")
 
 SHIFT_AXES: tuple[str, ...] = ("camera", "robot", "language", "light", "background", "noise", "layout")
 """The seven LIBERO-Plus distribution-shift axes, in the paper's table order."""
+
+OFFICIAL_CONDITIONS: tuple[str, ...] = tuple(f"liberoplus_{a}" for a in SHIFT_AXES)
+"""The conditions of LIBERO-Plus's official variants, one per axis (``liberoplus_camera``, ...)."""
 
 VIEW_INTERVENTION_KINDS: tuple[str, ...] = ("blackout", "gray", "blur")
 """Kinds of view intervention (applied to the policy's input, never to the simulator)."""
@@ -77,20 +85,27 @@ class Condition:
 
     Attributes:
         name: the public name (``"blur_wrist_6"``), as logged in ``val/rollout/<name>/success``.
-        kind: ``clean``, ``shift`` or a view-intervention kind (``blackout``, ``gray``, ``blur``).
+        kind: ``clean``, ``shift``, ``official`` or a view-intervention kind (``blackout``, ``gray``, ``blur``).
         view: the intervened view for view interventions, else None.
         strength: the blur strength for ``blur``, else None.
+        axis: the shift axis for ``shift`` and ``official``, else None.
     """
 
     name: str
     kind: str
     view: str | None = None
     strength: float | None = None
+    axis: str | None = None
 
     @property
     def is_shift(self) -> bool:
         """Applied by the simulator (one of :data:`SHIFT_AXES`)."""
         return self.kind == "shift"
+
+    @property
+    def is_official(self) -> bool:
+        """LIBERO-Plus's own variants of an axis (``liberoplus_<axis>``), built from the benchmark's task files."""
+        return self.kind == "official"
 
     @property
     def is_view_intervention(self) -> bool:
@@ -108,7 +123,9 @@ def parse_condition(name: str) -> Condition:
         if name == "clean":
             return Condition(name, "clean")
         if name in SHIFT_AXES:
-            return Condition(name, "shift")
+            return Condition(name, "shift", axis=name)
+        if name in OFFICIAL_CONDITIONS:
+            return Condition(name, "official", axis=name.removeprefix("liberoplus_"))
         m = _VIEW_RE.match(name)
         if m and m.group(2) in VIEW_NAMES:
             return Condition(name, m.group(1), m.group(2))
@@ -116,7 +133,8 @@ def parse_condition(name: str) -> Condition:
         if m and m.group(1) in VIEW_NAMES:
             return Condition(name, "blur", m.group(1), float(m.group(2)))
     raise ValueError(
-        f"condition: expected 'clean', a shift axis {list(SHIFT_AXES)}, 'blackout_<view>', 'gray_<view>' or "
+        f"condition: expected 'clean', a shift axis {list(SHIFT_AXES)}, 'liberoplus_<axis>', 'blackout_<view>', "
+        "'gray_<view>' or "
         f"'blur_<view>_<strength>' with view in {list(VIEW_NAMES)}, got {name!r}"
     )
 
@@ -124,6 +142,11 @@ def parse_condition(name: str) -> Condition:
 def is_shift(name: str) -> bool:
     """Whether ``name`` is a valid shift-axis condition."""
     return isinstance(name, str) and name in SHIFT_AXES
+
+
+def is_official(name: str) -> bool:
+    """Whether ``name`` is an official-variant condition (``liberoplus_<axis>``)."""
+    return isinstance(name, str) and name in OFFICIAL_CONDITIONS
 
 
 def is_view_intervention(name: str) -> bool:

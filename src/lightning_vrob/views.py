@@ -391,7 +391,7 @@ def parse_intervention(condition: str) -> Condition:
 
     Example:
         >>> parse_intervention("blur_third_6")
-        Condition(name='blur_third_6', kind='blur', view='third', strength=6.0)
+        Condition(name='blur_third_6', kind='blur', view='third', strength=6.0, axis=None)
     """
     try:
         cond = parse_condition(condition)

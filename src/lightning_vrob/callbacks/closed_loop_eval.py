@@ -74,6 +74,8 @@ class ClosedLoopEvalCallback(NamedCallback):
       (``log_per_suite``);
     - ``val/rollout/shift_total/success`` (and its interval and n): pooled over every rollout of the env-shift
       conditions in the plan (the paper's LIBERO-Plus "Total", not an average of the axes), when it has any;
+    - ``val/rollout/liberoplus_<axis>/success`` and ``val/rollout/liberoplus_total/success``: the same on
+      LIBERO-Plus's official variants (episodes with a ``variant``), apart from the runtime shifts;
     - ``val/view/collapse_index`` with ``val/view/collapse_index_lo`` / ``_hi`` (95 % paired bootstrap over
       episodes, :func:`~lightning_vrob.metrics.collapse_index_interval`) and ``val/view/regime`` (numeric code:
       0 both_needed, 1 wrist_dominant, 2 third_dominant, 3 either_sufficient; the name is printed and saved)
@@ -539,6 +541,8 @@ class ClosedLoopEvalCallback(NamedCallback):
                     log_rate(cond, suite, per_suite)
         if summary.shift_total is not None:
             log_rate("shift_total", None, summary.shift_total)
+        if summary.liberoplus_total is not None:
+            log_rate("liberoplus_total", None, summary.liberoplus_total)
         log(f"{self.metrics_prefix}/crashed", summary.crashed)
         if summary.collapse_index is not None and summary.regime_code is not None:
             log(f"{self.view_prefix}/collapse_index", summary.collapse_index)

@@ -90,6 +90,7 @@ class EpisodeRecord:
         shift: parameters the env shift applied, or None.
         attempts: how many times the episode was started.
         mesh_detail: render detail of the frames (``"full"`` or ``"faces<=N"``).
+        variant: the official LIBERO-Plus task of a ``liberoplus_<axis>`` episode, else None (then not written).
         crashed: no outcome (a non-empty ``error``, or ``crashed`` true in the input): left out of success rates.
         plan_index: the episode's index in the closed-loop callback's plan (None outside the callback).
         global_step: the training step that was evaluated (None outside the callback).
@@ -120,6 +121,7 @@ class EpisodeRecord:
     shift: Mapping[str, Any] | None = None
     attempts: int = 1
     mesh_detail: str = "full"
+    variant: str | None = None
     crashed: bool = False
     plan_index: int | None = None
     global_step: int | None = None
@@ -176,6 +178,7 @@ class EpisodeRecord:
             shift=None if shift is None else dict(shift),
             attempts=1 if attempts is None else attempts,
             mesh_detail=str(d.get("mesh_detail") or "full"),
+            variant=None if d.get("variant") is None else str(d["variant"]),
             crashed=crashed,
             plan_index=opt_int("plan_index"),
             global_step=opt_int("global_step"),
@@ -211,6 +214,8 @@ class EpisodeRecord:
         """The flat form: the fields in order (:attr:`extra` spread after them)."""
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "extra"}
         out["shift"] = None if self.shift is None else dict(self.shift)
+        if self.variant is None:
+            del out["variant"]  # episodes of every other condition keep the layout they always had
         return {**out, **{k: v for k, v in self.extra.items() if k not in out}}
 
     def to_json(self) -> str:

@@ -9,7 +9,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
-from lightning_vrob.conditions import SHIFT_AXES
+from lightning_vrob.conditions import OFFICIAL_CONDITIONS, SHIFT_AXES
 from lightning_vrob.metrics.reliance import (
     DEFAULT_SUFFICIENT_RATIO,
     REGIME_CODES,
@@ -146,6 +146,13 @@ class EvalSummary:
         return sum(shifts, SuccessStat()) if shifts else None
 
     @property
+    def liberoplus_total(self) -> SuccessStat | None:
+        """Pooled over every rollout of LIBERO-Plus's official variants (the benchmark's own Total); None without
+        one. Kept apart from :attr:`shift_total`, whose shifts are the library's runtime approximations."""
+        official = [st for c, st in self.stats.items() if c in OFFICIAL_CONDITIONS]
+        return sum(official, SuccessStat()) if official else None
+
+    @property
     def crashed(self) -> int:
         """Crashed episodes over every condition."""
         return sum(st.crashed for st in self.stats.values())
@@ -205,6 +212,10 @@ class EvalSummary:
         total = self.shift_total
         if total is not None:
             out |= {"shift_total": total.rate, "shift_total_interval": total.interval, "shift_total_n": total.completed}
+        plus = self.liberoplus_total
+        if plus is not None:
+            out |= {"liberoplus_total": plus.rate, "liberoplus_total_interval": plus.interval,
+                    "liberoplus_total_n": plus.completed}  # fmt: skip
         if self.collapse_index is not None:
             out["collapse_index"] = self.collapse_index
             if self.collapse_index_interval is not None:

@@ -59,6 +59,9 @@ class ReportTables:
         seeds: each method against its baseline over training seeds
             (:func:`~lightning_vrob.report.tables.across_seeds_table`, with ``across_seeds``).
         notes: what loading skipped or assumed, per run.
+        official: Table 1 on LIBERO-Plus's official variants (``success_table(..., official=True)``; None when no
+            run has ``liberoplus_<axis>`` episodes). Its axes are the benchmark's tasks, not the runtime shifts of
+            :attr:`success`.
     """
 
     success: pd.DataFrame
@@ -75,12 +78,14 @@ class ReportTables:
     intervention_pvalues: pd.DataFrame | None = None
     seeds: pd.DataFrame | None = None
     notes: list[str] = dataclasses.field(default_factory=list)
+    official: pd.DataFrame | None = None
 
     def markdown(self) -> str:
         """The report as Markdown: every table with its footnote, then the notes."""
         b = self.baseline
         sections: list[tuple[str, pd.DataFrame | None]] = [
             ("## Success rates (%)", self.success),
+            ("## Success rates (%) on LIBERO-Plus's official variants", self.official),
             (f"## Δ vs {b} (pp)", self.deltas),
             (f"## Paired tests vs {b} (exact McNemar p)", self.pvalues),
             (f"## Total vs {b}, start states as the unit", self.clustered),
@@ -185,6 +190,9 @@ def build_tables(
         baseline=baseline,
         notes=[n for run in runs for n in run.notes],
     )
+    if any(r.rollouts is not None and not r.rollouts.empty and r.rollouts["condition"].astype(str)
+           .str.startswith("liberoplus_").any() for r in runs):  # fmt: skip
+        out.official = success_table(runs, step, official=True)
     if across_seeds:
         out.seeds = across_seeds_table(runs, across_seeds, step)
     if baseline is not None:
@@ -274,6 +282,8 @@ def write_report(
     (out / "table.md").write_text(t.markdown() + "\n", encoding="utf-8")
     written["table.md"] = out / "table.md"
     put("table.csv", t.success)
+    if t.official is not None:
+        put("table_official.csv", t.official)
     put("deltas.csv", t.deltas, raw=True)
     put("pvalues.csv", t.pvalues)
     put("clustered.csv", t.clustered)

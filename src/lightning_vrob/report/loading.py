@@ -45,11 +45,13 @@ ROLLOUT_FIELDS: tuple[str, ...] = (
     "wall_s",
     "error",
     "global_step",
+    "variant",
 )
 """Episode fields kept from the JSONL records (missing ones are null)."""
 
-EPISODE_KEY: tuple[str, ...] = ("suite", "task_id", "init_state", "seed", "severity")
-"""Fields that identify one episode of the plan across conditions (and across runs evaluated on one plan)."""
+EPISODE_KEY: tuple[str, ...] = ("suite", "task_id", "init_state", "seed", "severity", "variant")
+"""Fields that identify one episode of the plan across conditions (and across runs evaluated on one plan); the
+``variant`` is None except for LIBERO-Plus's official variants, where it names the task."""
 
 _DEDUPE_KEY = (*EPISODE_KEY, "condition", "global_step")
 _PATH_STEP = re.compile(r"(?:^|[-_])step=(\d+)(?:$|[-_.])")

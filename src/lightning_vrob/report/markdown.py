@@ -43,6 +43,12 @@ _HEADS = {
         f"present (not the mean of the axis rates). {_DASH}: no completed rollout (excluded from Total). n counts "
         "completed episodes; a crashed episode (recorded with an error) has no outcome and is left out of the rate."
     ),
+    "success_official": (
+        "Success rates (%) on LIBERO-Plus's official variants (the benchmark's own task files, one episode per "
+        "variant, conditions `liberoplus_<axis>`), [95 % Wilson interval] and n episodes; Original = `clean`. Total "
+        "pools every official variant run. Axes with no variant run (light and background need the benchmark's "
+        f"assets.zip) are {_DASH} and do not enter Total: their skipped counts are in the evaluation's plan.json."
+    ),
     "interventions": (
         "View interventions: success rates (%) pooled over suites, [95 % Wilson interval] and n episodes; "
         "gray = the view replaced by its mean colour; collapse_index = (S(blackout_third) - S(blackout_wrist)) / "
@@ -91,7 +97,7 @@ def _footnote(df: pd.DataFrame) -> str:
         )
     if kind not in _HEADS:
         return ""
-    if kind != "success":
+    if kind not in ("success", "success_official"):
         return _HEADS[kind]
     steps, counts = df.attrs.get("step", {}), df.attrs.get("episodes", df.attrs.get("n", {}))
     per_run = []

@@ -27,7 +27,7 @@ from typing import Any
 
 import pandas as pd
 
-from lightning_vrob.conditions import SHIFT_AXES, VIEW_NAMES, parse_condition
+from lightning_vrob.conditions import OFFICIAL_CONDITIONS, SHIFT_AXES, VIEW_NAMES, parse_condition
 from lightning_vrob.metrics import (
     DEFAULT_SUFFICIENT_RATIO,
     SuccessStat,
@@ -59,6 +59,7 @@ __all__ = [
     "mcnemar_table",
     "placement_table",
     "success_table",
+    "OFFICIAL_COLUMN_CONDITIONS",
 ]
 
 TABLE_COLUMNS: tuple[str, ...] = (
@@ -80,6 +81,13 @@ COLUMN_CONDITIONS: dict[str, tuple[str, ...]] = {
     "Total": SHIFT_AXES,
 }
 """Conditions each table column pools."""
+
+OFFICIAL_COLUMN_CONDITIONS: dict[str, tuple[str, ...]] = {
+    "Original": ("clean",),
+    **{axis.capitalize(): (f"liberoplus_{axis}",) for axis in SHIFT_AXES},
+    "Total": OFFICIAL_CONDITIONS,
+}
+"""Conditions each column of the official-variant table pools (LIBERO-Plus's own tasks, ``liberoplus_<axis>``)."""
 
 PLACEMENT_ORDER: tuple[str, ...] = ("third", "wrist", "both", "none")
 """Row order of :func:`placement_table` by attacked views (then any other tag, then ``unknown``)."""
@@ -105,8 +113,12 @@ def _put(attrs: dict[str, Any], row: Any, col: str, cell: SuccessStat | Collapse
     return 100.0 * cell.rate
 
 
-def success_table(runs: Sequence[RunData], step: int | None = None) -> pd.DataFrame:
+def success_table(runs: Sequence[RunData], step: int | None = None, *, official: bool = False) -> pd.DataFrame:
     """The paper's success table: one row per run, columns :data:`TABLE_COLUMNS`, success rates in %.
+
+    With ``official=True`` the axis columns and Total are LIBERO-Plus's official variants (conditions
+    ``liberoplus_<axis>``, :data:`OFFICIAL_COLUMN_CONDITIONS`) instead of the library's runtime shifts: the two
+    are different measurements and never share a table (``attrs["kind"]`` is ``"success_official"``).
 
     Original is the ``clean`` condition, each axis pools its rollouts over all suites, and Total pools every
     rollout of the LIBERO-Plus axes present (axes without rollouts are NaN and do not enter Total). Rates are
@@ -137,13 +149,12 @@ def success_table(runs: Sequence[RunData], step: int | None = None) -> pd.DataFr
         ([100.0, 100.0, 50.0], 66.67)
     """
     rows: dict[str, dict[str, float]] = {}
-    attrs = _new_attrs("success")
+    attrs = _new_attrs("success_official" if official else "success")
+    columns = OFFICIAL_COLUMN_CONDITIONS if official else COLUMN_CONDITIONS
     for run in runs:
         df, used = run.select(step)
         attrs["step"][run.name] = used
-        rows[run.name] = {
-            col: _put(attrs, run.name, col, pooled_cell(df, COLUMN_CONDITIONS[col])) for col in TABLE_COLUMNS
-        }
+        rows[run.name] = {col: _put(attrs, run.name, col, pooled_cell(df, columns[col])) for col in TABLE_COLUMNS}
     out = pd.DataFrame.from_dict(rows, orient="index", columns=list(TABLE_COLUMNS)).astype(float)
     out.index.name = "run"
     out.attrs = attrs

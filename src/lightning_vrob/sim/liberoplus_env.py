@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import ast
 import contextlib
+import functools
 import random
 import re
 from collections import Counter
@@ -53,6 +54,7 @@ __all__ = [
     "liberoplus_camera_pose",
     "liberoplus_robot_qpos",
     "VariantPlan",
+    "liberoplus_task",
     "make_liberoplus_env",
     "plan_liberoplus_variants",
 ]
@@ -266,6 +268,7 @@ def make_liberoplus_env(
     fast_render: bool = True,
     wait_steps: int | None = None,
     render: bool = True,
+    hard_reset: bool = False,
     mesh_detail: int | str | None = None,
 ) -> Any:
     """A :class:`~lightning_vrob.sim.envs.SimEnv` of one official LIBERO-Plus task (see the module docstring).
@@ -277,7 +280,8 @@ def make_liberoplus_env(
         task: the task, from :func:`~lightning_vrob.sim.liberoplus.liberoplus_tasks`.
         root: the benchmark root the task was listed from (default: :func:`~lightning_vrob.sim.liberoplus.liberoplus_root`).
         instruction: the instruction the env reports (default: the task's BDDL ``:language``, lower-case).
-        image_size, cameras, fast_render, render, mesh_detail: as for :func:`~lightning_vrob.sim.envs.make_env`.
+        image_size, cameras, fast_render, render, hard_reset, mesh_detail: as for
+            :func:`~lightning_vrob.sim.envs.make_env`.
         wait_steps: no-op steps after each reset (default: the library's, LIBERO's 10).
 
     Raises:
@@ -336,7 +340,31 @@ def make_liberoplus_env(
 
     frames: dict[str, Any] = {"image_size": image_size, "cameras": cameras, "fast_render": fast_render}
     frames["wait_steps"] = NUM_WAIT_STEPS if wait_steps is None else wait_steps
-    return SimEnv(build, info, init_states=init_states, mesh_detail=mesh_detail, **frames)
+    return SimEnv(build, info, init_states=init_states, hard_reset=hard_reset, mesh_detail=mesh_detail, **frames)
+
+
+def liberoplus_task(suite: str, name: str, root: str | Path | None = None) -> LiberoPlusTask:
+    """One official task by its name (looked up in its axis's list, cached per root).
+
+    Raises:
+        ValueError: no such task in ``suite`` (or its files are missing).
+    """
+    from lightning_vrob.sim.liberoplus import liberoplus_axis
+
+    axis = liberoplus_axis(name)
+    if axis is None:
+        raise ValueError(f"variant: expected a LIBERO-Plus task name (with its perturbation parameters), got {name!r}")
+    found = _tasks_by_name(axis, suite, None if root is None else str(root)).get(name)
+    if found is None:
+        raise ValueError(f"variant: no LIBERO-Plus {axis} task {name!r} in {suite} (or its task files are missing)")
+    return found
+
+
+@functools.cache
+def _tasks_by_name(axis: str, suite: str, root: str | None) -> dict[str, LiberoPlusTask]:
+    from lightning_vrob.sim.liberoplus import liberoplus_tasks
+
+    return {t.name: t for t in liberoplus_tasks(axis, suite, root=root)}
 
 
 @dataclass(frozen=True)
@@ -352,6 +380,15 @@ class VariantPlan:
     tasks: list[LiberoPlusTask]
     skipped: Counter = field(default_factory=Counter)
     available: Counter = field(default_factory=Counter)
+
+    def specs(self, seed: int = 0) -> list[Any]:
+        """The evaluation episodes: one per variant (the benchmark's protocol), from its first init state, under
+        condition ``liberoplus_<axis>`` with the variant's unperturbed task as ``task_id``."""
+        from lightning_vrob.sim.rollout.records import EpisodeSpec
+
+        return [
+            EpisodeSpec(t.suite, _base_task_id(t), 0, f"liberoplus_{t.axis}", seed, variant=t.name) for t in self.tasks
+        ]
 
 
 _NEEDS_ASSETS = "needs LIBERO-Plus's assets.zip (light files, textures): not built by this library"

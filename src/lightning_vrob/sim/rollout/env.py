@@ -21,6 +21,12 @@ RESET_MODES: tuple[str, str] = ("soft", "hard")
 
 
 def _make_shift(spec: EpisodeSpec) -> Any:
+    if spec.variant is not None and "_noise_" in spec.variant:  # an official noise task: its own corruption
+        from lightning_vrob.sim.liberoplus import liberoplus_axis
+        from lightning_vrob.sim.liberoplus_env import LiberoPlusNoise, liberoplus_task
+
+        if liberoplus_axis(spec.variant) == "noise":
+            return LiberoPlusNoise(liberoplus_task(spec.suite, spec.variant).params["noise"], spec.seed)
     if not is_shift(spec.condition):
         return None
     from lightning_vrob.sim import shifts
@@ -113,7 +119,7 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         )
         self.action_space = spaces.Box(-1.0, 1.0, (action_horizon, 7), np.float32)
         self.sim_env: Any = None
-        self._env_key: tuple[str, int] | None = None
+        self._env_key: tuple[str, int, str | None] | None = None
         self.spec_: EpisodeSpec | None = None
         self._shift: Any = None
         self._video = False
@@ -127,20 +133,26 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         from lightning_vrob.sim.envs import make_env
 
         cur = self.sim_env
-        if cur is not None and self._env_key == (spec.suite, spec.task_id):
+        if cur is not None and self._env_key == (spec.suite, spec.task_id, spec.variant):
             return cur
         t0 = time.perf_counter()
         if cur is not None:  # close (and collect) the old env before the next one: no stale EGL frames
             cur.close()
             self.sim_env = None
-        self.sim_env = make_env(spec.suite, spec.task_id, image_size=self.image_size, **self._build_kwargs)
+        if spec.variant is not None:  # an official LIBERO-Plus task, built as the benchmark builds it
+            from lightning_vrob.sim.liberoplus_env import liberoplus_task, make_liberoplus_env
+
+            task = liberoplus_task(spec.suite, spec.variant)
+            self.sim_env = make_liberoplus_env(task, image_size=self.image_size, **self._build_kwargs)
+        else:
+            self.sim_env = make_env(spec.suite, spec.task_id, image_size=self.image_size, **self._build_kwargs)
         info = self.sim_env.info
         if self.instruction_source != "bddl" and info.bddl_file and spec.suite.startswith("libero"):
             from lightning_vrob.sim.instructions import task_instruction
 
             text = task_instruction(info.name, info.instruction, self.instruction_source)
             self.sim_env.info = dataclasses.replace(info, instruction=text)  # reset() starts from info.instruction
-        self._env_key = (spec.suite, spec.task_id)
+        self._env_key = (spec.suite, spec.task_id, spec.variant)
         self.timing["build"] += time.perf_counter() - t0
         return self.sim_env
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, fields
@@ -15,8 +16,9 @@ import numpy as np
 from lightning_vrob._checks import is_int
 from lightning_vrob.conditions import parse_condition
 
-EpisodeKey = tuple[str, int, int, str, int, "int | None"]
-"""``(suite, task_id, init_state, condition, seed, severity)``: what identifies an episode."""
+EpisodeKey = tuple[Any, ...]
+"""``(suite, task_id, init_state, condition, seed, severity)``, and the ``variant`` after them for an official
+LIBERO-Plus episode: what identifies an episode."""
 
 
 @dataclass(frozen=True)
@@ -32,6 +34,9 @@ class EpisodeSpec:
             view intervention (``blackout_third``, ``gray_wrist``, ``blur_wrist_6``, ...).
         seed: seeds the env reset and the shift.
         severity: shift severity 1..5 (None: drawn per episode by the shift); ignored for other conditions.
+        variant: the official LIBERO-Plus task (its name, e.g. ``"..._view_0_0_100_2_352_initstate_0"``) of a
+            ``liberoplus_<axis>`` condition, whose base task is ``task_id`` of ``suite``; None for every other
+            condition. ``init_state`` is then the index in the variant's own init states (the benchmark runs 0).
     """
 
     suite: str
@@ -40,6 +45,7 @@ class EpisodeSpec:
     condition: str = "clean"
     seed: int = 0
     severity: int | None = None
+    variant: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.suite, str) or not self.suite:
@@ -50,7 +56,15 @@ class EpisodeSpec:
                 raise ValueError(f"{name}: expected an int >= 0, got {v!r}")
         if self.severity is not None and not is_int(self.severity, 1, 5, numpy=True):
             raise ValueError(f"severity: expected None or an int in 1..5, got {self.severity!r}")
-        parse_condition(self.condition)
+        cond = parse_condition(self.condition)
+        if cond.is_official and (not isinstance(self.variant, str) or not self.variant):
+            raise ValueError(
+                f"variant: expected a LIBERO-Plus task name for condition {self.condition!r}, got {self.variant!r}"
+            )
+        if not cond.is_official and self.variant is not None:
+            raise ValueError(
+                f"variant: expected None for condition {self.condition!r} (only liberoplus_<axis> names one), got {self.variant!r}"
+            )
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], *, where: str = "spec") -> EpisodeSpec:
@@ -69,7 +83,8 @@ class EpisodeSpec:
     def key(self) -> str:
         """Unique id used to skip finished episodes on a rerun."""
         sev = "-" if self.severity is None else str(self.severity)
-        return f"{self.suite}/{self.task_id}/{self.init_state}/{self.condition}/{sev}/{self.seed}"
+        key = f"{self.suite}/{self.task_id}/{self.init_state}/{self.condition}/{sev}/{self.seed}"
+        return key if self.variant is None else f"{key}/{self.variant}"
 
 
 @dataclass
@@ -108,10 +123,13 @@ class EpisodeResult:
     shift: dict[str, Any] | None = None
     attempts: int = 1
     mesh_detail: str = "full"
+    variant: str | None = None  # the spec's (an official LIBERO-Plus episode's task)
 
     @property
     def spec(self) -> EpisodeSpec:
-        return EpisodeSpec(self.suite, self.task_id, self.init_state, self.condition, self.seed, self.severity)
+        return EpisodeSpec(
+            self.suite, self.task_id, self.init_state, self.condition, self.seed, self.severity, self.variant
+        )
 
     @property
     def key(self) -> str:
@@ -132,11 +150,14 @@ class EpisodeResult:
         return cls(
             spec.suite, spec.task_id, spec.init_state, spec.condition, spec.seed, spec.severity,
             success=False, steps=steps, wall_s=wall_s, error=error, worker=worker, attempts=attempts,
-            mesh_detail=mesh_detail,
+            mesh_detail=mesh_detail, variant=spec.variant,
         )  # fmt: skip
 
     def to_json(self) -> str:
-        return json.dumps(asdict(self), default=_json_default)
+        d = asdict(self)
+        if self.variant is None:
+            del d["variant"]  # results of every other condition keep the layout they always had
+        return json.dumps(d, default=_json_default)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> EpisodeResult:
@@ -185,7 +206,7 @@ def episode_key(obj: Any) -> EpisodeKey:
         str(obj.condition),
         0 if obj.seed is None else int(obj.seed),
         None if sev is None else int(sev),
-    )
+    ) + ((str(variant),) if (variant := getattr(obj, "variant", None)) is not None else ())
 
 
 def read_jsonl(path: str | os.PathLike) -> list[dict[str, Any]]:
@@ -258,6 +279,10 @@ class JsonlLog:
             self.append_line(json.dumps(dict(record), default=_json_default))
 
 
+def _own_start(variant: str) -> bool:
+    return bool(re.search(r"_add_\d+$|_level\d+_sample\d+$", variant))
+
+
 def check_train_overlap(
     specs: Iterable[Any],
     train_init_states: Iterable[tuple[str, int, int]] | None,
@@ -290,7 +315,10 @@ def check_train_overlap(
     if train_init_states is None:
         return []
     train = {(str(s), int(t), int(i)) for s, t, i in train_init_states}
-    overlap = sorted({k[:3] for k in map(episode_key, specs)} & train)
+    # an official layout variant starts from its own init-state file (other objects, other placements); every other
+    # official variant from its base task's (LIBERO-Plus runs init state 0 of it: a training start for many policies)
+    keys = [k for k in map(episode_key, specs) if len(k) < 7 or not _own_start(k[6])]
+    overlap = sorted({k[:3] for k in keys} & train)
     if overlap:
         shown = ", ".join(map(str, overlap[:10])) + (f" ... ({len(overlap)} in all)" if len(overlap) > 10 else "")
         msg = (
