@@ -591,18 +591,17 @@ def episode_specs(p: Protocol, conditions: Sequence[str], init_states: Sequence[
 
 
 def done_keys(path: Path) -> set[str]:
+    from lightning_vrob._jsonio import read_jsonl
     from lightning_vrob.sim.rollout import EpisodeSpec
 
     keys: set[str] = set()
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                r = json.loads(line)
-                spec = EpisodeSpec(r["suite"], r["task_id"], r["init_state"], r["condition"], r["seed"], r["severity"])
-            except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-                continue  # a torn last line of an interrupted run
-            if not r.get("error"):  # an episode without an outcome (crash, timeout) is run again
-                keys.add(spec.key)
+    for r in read_jsonl(path).rows:  # a torn last line of an interrupted run is skipped
+        try:
+            spec = EpisodeSpec(r["suite"], r["task_id"], r["init_state"], r["condition"], r["seed"], r["severity"])
+        except (KeyError, TypeError, ValueError):
+            continue
+        if not r.get("error"):  # an episode without an outcome (crash, timeout) is run again
+            keys.add(spec.key)
     return keys
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -137,3 +138,47 @@ def test_the_episode_env_hands_the_policy_the_chosen_instruction() -> None:
         env.close()
     with pytest.raises(ValueError, match="instruction_source"):
         ChunkedEpisodeEnv(instruction_source="auto")  # resolved by the runner, never by a worker
+
+
+@pytest.mark.sim
+def test_callback_follows_the_training_data_and_refuses_the_other_convention(tmp_path: Path) -> None:
+    import lightning as L
+    from torch.utils.data import DataLoader
+
+    from _toy import PooledLinearPolicy, PooledViewData
+    from lightning_vrob.callbacks import ClosedLoopEvalCallback
+
+    class Data(L.LightningDataModule):  # the training instructions of a LeRobot LIBERO dataset, toy batches
+        train_instructions = frozenset(libero_task_language(n) for n, _ in TASKS)
+
+        def train_dataloader(self):  # noqa: ANN202
+            return DataLoader(PooledViewData(), batch_size=8)
+
+        def val_dataloader(self):  # noqa: ANN202
+            return DataLoader(PooledViewData(), batch_size=16)
+
+    seen: list[Any] = []
+
+    def runner(policy, specs, *, on_result=None, **kw):  # noqa: ANN001, ANN202
+        seen.append(kw.get("instruction_source"))
+        return [{"suite": s.suite, "task_id": s.task_id, "init_state": s.init_state, "condition": s.condition,
+                 "success": True} for s in specs]  # fmt: skip
+
+    def fit(**kw: Any) -> ClosedLoopEvalCallback:
+        cb = ClosedLoopEvalCallback(["libero_spatial"], [0, 1], [30], ["clean"], runner=runner, progress_bar=False,
+                                    plots=False, dirpath=tmp_path / "cl", **kw)  # fmt: skip
+        trainer = L.Trainer(callbacks=[cb], max_epochs=1, limit_train_batches=1, limit_val_batches=1, logger=False,
+                            enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                            num_sanity_val_steps=0, default_root_dir=tmp_path)  # fmt: skip
+        trainer.fit(PooledLinearPolicy(("wrist",), lr=0.0), datamodule=Data())
+        return cb
+
+    fit()
+    assert seen == ["task_language"]  # auto: LIBERO's task.language, what the data carries
+    with pytest.raises(ValueError, match="ClosedLoopEvalCallback: 2 evaluated task.*instruction_check='warn'"):
+        fit(instruction_source="bddl")
+    with pytest.warns(UserWarning, match="never had"):
+        fit(instruction_source="bddl", instruction_check="warn")
+    assert seen[-1] is None  # bddl: the runner's default, nothing passed
+    with pytest.raises(ValueError, match="instruction_check: expected 'raise' or 'warn'"):
+        ClosedLoopEvalCallback(runner=runner, instruction_check="ignore")

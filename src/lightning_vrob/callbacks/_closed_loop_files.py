@@ -24,6 +24,7 @@ from typing import Any
 
 from lightning.pytorch.utilities import rank_zero_warn
 
+from lightning_vrob._jsonio import read_jsonl
 from lightning_vrob.metrics import EpisodeRecord, EvalSummary
 
 PARTIAL_GLOB = "episodes.partial.rank*.jsonl"
@@ -74,12 +75,10 @@ def done_records(
     in the plan and its episode key matches the plan's episode at that index; the first record of an index wins (a
     record is never replaced).
     """
-    from lightning_vrob.sim.rollout import read_jsonl
-
     out: dict[int, EpisodeRecord] = {}
     files = [eval_dir / "episodes.jsonl", *sorted(eval_dir.glob(PARTIAL_GLOB))]
     for f in files:
-        for line in read_jsonl(f):
+        for line in read_jsonl(f).rows:
             try:
                 rec = EpisodeRecord.from_dict(line, where=str(f))
             except ValueError:
@@ -108,10 +107,8 @@ def write_records(eval_dir: Path, records: Sequence[EpisodeRecord]) -> None:
     """
     merged: dict[int, Any] = {int(r.plan_index): r for r in records if r.plan_index is not None}
     existing_path = eval_dir / "episodes.jsonl"
-    from lightning_vrob.sim.rollout import read_jsonl
-
     for f in [existing_path, *sorted(eval_dir.glob(PARTIAL_GLOB))]:
-        for rec in read_jsonl(f):
+        for rec in read_jsonl(f).rows:
             if isinstance(rec.get("plan_index"), int) and rec["plan_index"] in merged:
                 merged[rec["plan_index"]] = rec  # the record on disk, as it was written
     lines = [r.to_json() if isinstance(r, EpisodeRecord) else json.dumps(r) for r in map(merged.get, sorted(merged))]

@@ -138,6 +138,13 @@ class ClosedLoopEvalCallback(NamedCallback):
             to the runner. Part of the protocol: evaluate at the detail the training frames were rendered at.
         render_detail_check: at ``setup``, when the datamodule has ``render_details`` (the details its training
             frames were rendered at), a mismatch with ``mesh_detail`` raises (``"raise"``) or warns (``"warn"``).
+        instruction_source: the instruction a LIBERO task hands the policy: ``"bddl"`` (the BDDL ``:language``, this
+            library's demos), ``"task_language"`` (LIBERO's ``task.language``, LeRobot's and the RLDS datasets') or
+            ``"auto"`` (default): at ``setup``, the one the datamodule's ``train_instructions`` follow, else
+            ``"bddl"`` (:mod:`lightning_vrob.sim.instructions`). Passed to the runner when it is not ``"bddl"``.
+        instruction_check: at ``setup``, when the datamodule has ``train_instructions``, an evaluated LIBERO task
+            whose instruction (before a language shift) the training data never had raises (``"raise"``, naming the
+            nearest training instruction) or warns (``"warn"``).
         name: tells several evaluators in one Trainer apart: their metrics are logged under it (see above) and it is
             part of the checkpoint key. The key is the plan, the schedule and the name, not ``dirpath``: a resumed run
             whose folder moved keeps its curve points.
@@ -198,6 +205,8 @@ class ClosedLoopEvalCallback(NamedCallback):
         train_overlap: str = "raise",
         mesh_detail: int | str | None = "full",
         render_detail_check: str = "raise",
+        instruction_source: str = "auto",
+        instruction_check: str = "raise",
         name: str | None = None,
     ) -> None:
         super().__init__(name)
@@ -229,6 +238,13 @@ class ClosedLoopEvalCallback(NamedCallback):
             raise ValueError(f"train_overlap: expected 'raise' or 'warn', got {train_overlap!r}")
         if render_detail_check not in ("raise", "warn"):
             raise ValueError(f"render_detail_check: expected 'raise' or 'warn', got {render_detail_check!r}")
+        if instruction_check not in ("raise", "warn"):
+            raise ValueError(f"instruction_check: expected 'raise' or 'warn', got {instruction_check!r}")
+        from lightning_vrob.sim.instructions import check_instruction_source
+
+        self._instruction_source = check_instruction_source(instruction_source)
+        self._instruction_check = instruction_check
+        self._resolved_source = "bddl" if instruction_source == "auto" else instruction_source
         if runner_kwargs is not None and "mesh_detail" in runner_kwargs:
             raise ValueError(
                 "runner_kwargs: 'mesh_detail' is an argument of ClosedLoopEvalCallback, not a runner kwarg"
@@ -334,6 +350,28 @@ class ClosedLoopEvalCallback(NamedCallback):
             from lightning_vrob.sim.rollout import check_render_detail
 
             check_render_detail(details, self._detail_tag, self._render_detail_check, flag="render_detail_check")
+        self._check_instructions(datamodule)
+
+    def _check_instructions(self, datamodule: Any) -> None:
+        """Resolve the instruction convention and check the plan's instructions against the training data's."""
+        train = getattr(datamodule, "train_instructions", None) if datamodule is not None else None
+        if train is None and self._instruction_source in ("auto", "bddl"):
+            self._resolved_source = "bddl"
+            return
+        from lightning_vrob.sim.rollout import RolloutOptions
+
+        options = RolloutOptions(
+            instruction_source=self._instruction_source, train_instructions=train,
+            on_instruction_mismatch=self._instruction_check,
+        )  # fmt: skip
+        self._resolved_source = options.check_instructions(self._plan, what="ClosedLoopEvalCallback",
+                                                           flag="instruction_check")  # fmt: skip
+        names, var_kw = _accepts(self._resolve_runner())
+        if self._resolved_source != "bddl" and not var_kw and "instruction_source" not in names:
+            raise ValueError(
+                f"instruction_source: {self._resolved_source!r} needs a runner that accepts instruction_source=...; "
+                f"{getattr(self._runner, '__name__', type(self._runner).__name__)} does not"
+            )
 
     def _due(self, trainer: L.Trainer) -> bool:
         if trainer.sanity_checking:
@@ -446,6 +484,8 @@ class ClosedLoopEvalCallback(NamedCallback):
         }
         if self._mesh_detail is not None:  # only a reduced detail needs the runner to know it
             kwargs["mesh_detail"] = self._mesh_detail
+        if self._resolved_source != "bddl":  # nor does the BDDL instruction, every runner's default
+            kwargs["instruction_source"] = self._resolved_source
         kwargs.update(self._runner_kwargs)
         kwargs = {k: v for k, v in kwargs.items() if var_kw or k in names}
         results: list[Any]

@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from lightning_vrob._checks import is_int, is_real
+from lightning_vrob._jsonio import read_jsonl
 
 _PARTS = ".parts"
 _ATTEMPTS = "attempts.jsonl"
@@ -149,18 +150,6 @@ def _append_jsonl(path: Path, record: dict[str, Any]) -> None:
         fh.write(json.dumps(record) + "\n")
         fh.flush()
         os.fsync(fh.fileno())
-
-
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
-    if not path.exists():
-        return []
-    out = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:  # a torn last line from a killed run
-            continue
-    return out
 
 
 def _compression(name: str | None) -> dict[str, Any]:
@@ -435,7 +424,7 @@ def generate_task(
     part_files = sorted(parts_dir.glob("init_*.hdf5")) if parts_dir.exists() else []
     _check_detail([task_file, *part_files], detail)
     parts = {int(p.stem.split("_")[1]) for p in part_files}
-    attempts = {int(r["init_state"]): r for r in _read_jsonl(parts_dir / _ATTEMPTS)}
+    attempts = {int(r["init_state"]): r for r in read_jsonl(parts_dir / _ATTEMPTS).rows}
     if retry_failed:
         attempts = {i: r for i, r in attempts.items() if r.get("success")}
     done = set(existing) | parts
@@ -485,7 +474,7 @@ def generate_task(
     finally:
         if env is not None:
             env.close()
-    attempts = {int(r["init_state"]): r for r in _read_jsonl(parts_dir / _ATTEMPTS)}
+    attempts = {int(r["init_state"]): r for r in read_jsonl(parts_dir / _ATTEMPTS).rows}
     report.attempted = len(attempts)
     report.succeeded = sum(1 for r in attempts.values() if r.get("success"))
     report.failures = {i: r.get("error", "") for i, r in sorted(attempts.items()) if not r.get("success")}

@@ -13,6 +13,7 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
+from lightning_vrob._jsonio import to_json_value
 from lightning_vrob.conditions import SHIFT_AXES
 
 POOLED: str = "all"
@@ -219,8 +220,12 @@ class EpisodeRecord:
         return {**out, **{k: v for k, v in self.extra.items() if k not in out}}
 
     def to_json(self) -> str:
-        """One JSON line (non-finite numbers written as null)."""
-        return json.dumps(json_ready(self.to_dict()))
+        """One JSON line (non-finite numbers written as null).
+
+        Raises:
+            TypeError: a value (e.g. in :attr:`extra`) is not JSON data (the rules of ``to_json_value``).
+        """
+        return json.dumps(to_json_value(self.to_dict()))
 
     @classmethod
     def from_json(cls, line: str, *, where: str = "record") -> EpisodeRecord:
@@ -233,26 +238,6 @@ class EpisodeRecord:
         if not isinstance(obj, dict):
             raise ValueError(f"{where}: expected a JSON object, got {type(obj).__name__}")
         return cls.from_dict(obj, where=where)
-
-
-def json_ready(x: Any) -> Any:
-    """A JSON-serialisable copy of ``x``: mappings, sequences, numbers and strings; non-finite floats become None,
-    numpy/torch scalars and arrays their Python values, other objects their ``str``."""
-    if isinstance(x, Mapping):
-        return {str(k): json_ready(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [json_ready(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, (str, int, float, bool)) or x is None:
-        return x
-    if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        return json_ready(dataclasses.asdict(x))
-    if callable(getattr(x, "item", None)) and getattr(x, "ndim", 0) == 0:
-        return json_ready(x.item())
-    if callable(getattr(x, "tolist", None)):
-        return json_ready(x.tolist())
-    return str(x)
 
 
 def as_records(results: Iterable[Any], where: str = "results") -> list[EpisodeRecord]:

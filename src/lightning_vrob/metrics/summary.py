@@ -9,6 +9,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
+from lightning_vrob._jsonio import to_json_value
 from lightning_vrob.conditions import OFFICIAL_CONDITIONS, SHIFT_AXES
 from lightning_vrob.metrics.reliance import (
     DEFAULT_SUFFICIENT_RATIO,
@@ -21,7 +22,6 @@ from lightning_vrob.metrics.success import (
     POOLED,
     SuccessStat,
     as_records,
-    json_ready,
     paired_blackout_successes,
     success_stats,
 )
@@ -67,7 +67,7 @@ class EvalPoint:
         """The JSON-ready dict (non-finite numbers as None): the checkpoint's history entry and ``plot_curves``'
         entry format (``step``, ``epoch``, ``rates``, ``intervals``, ``n``, ``collapse_index``,
         ``collapse_index_interval``, ``regime``)."""
-        return json_ready({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+        return to_json_value({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> EvalPoint:
@@ -223,7 +223,7 @@ class EvalSummary:
                 out["collapse_index_n"] = self.collapse_index_n
             out |= {"regime": self.regime, "regime_code": self.regime_code}
         out |= {k: v for k, v in (("mesh_detail", self.mesh_detail), ("seconds", self.seconds)) if v is not None}
-        return json_ready(out)
+        return to_json_value(out)
 
     def to_json(self) -> str:
         """The text of ``summary.json`` (:meth:`to_dict`, indented)."""

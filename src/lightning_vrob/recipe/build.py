@@ -463,6 +463,8 @@ def build_callbacks(
             train_overlap=rollout.train_overlap,
             mesh_detail="full" if rollout.mesh_detail is None else rollout.mesh_detail,
             render_detail_check=rollout.render_detail_check,
+            instruction_source=rollout.instruction_source,
+            instruction_check=rollout.instruction_check,
         )
         with _options_of("rollout", rollout, _ROLLOUT_ARGS.get):
             cbs.append(

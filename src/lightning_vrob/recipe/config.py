@@ -331,6 +331,10 @@ class RolloutConfig:
             (faster); null: the runner's default.
         mesh_detail: render detail of the evaluation's frames (``full`` or a face budget per visual mesh); null:
             the training data's (``data.mesh_detail`` for generated demos, ``full`` for a dataset made elsewhere).
+        instruction_source: the LIBERO instruction convention handed to the policy (``auto``: the training data's;
+            ``bddl`` or ``task_language``, see :mod:`lightning_vrob.sim.instructions`).
+        instruction_check: ``raise`` (default) or ``warn`` when an evaluated task's instruction is not in the
+            training data.
         render_detail_check: ``raise`` (default) or ``warn`` when the training frames were rendered at another
             mesh detail than the evaluation's.
     """
@@ -358,6 +362,8 @@ class RolloutConfig:
     reset: Literal["hard", "soft"] | None = None
     mesh_detail: int | str | None = None
     render_detail_check: Literal["raise", "warn"] = "raise"
+    instruction_source: Literal["auto", "bddl", "task_language"] = "auto"
+    instruction_check: Literal["raise", "warn"] = "raise"
 
 
 @dataclass

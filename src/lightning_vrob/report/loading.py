@@ -29,6 +29,7 @@ from typing import Any
 
 import pandas as pd
 
+from lightning_vrob._jsonio import NOT_OBJECT, read_jsonl
 from lightning_vrob.metrics import EpisodeRecord
 
 __all__ = ["ROLLOUT_FIELDS", "RunData", "load_run", "load_runs", "read_rollouts_jsonl"]
@@ -180,29 +181,24 @@ def read_rollouts_jsonl(path: str | Path) -> tuple[list[dict[str, Any]], list[st
 
     Returns:
         ``(records, notes)``; records are flat dicts (a nested ``spec`` is merged in, outer fields win).
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
     """
     path = Path(path)
-    text = path.read_bytes().decode("utf-8", errors="replace")
-    lines = text.split("\n")
-    last = max((i for i, ln in enumerate(lines) if ln.strip()), default=-1)
+    if not path.exists():
+        raise FileNotFoundError(f"path: expected an existing JSONL file, got {str(path)!r}")
+    read = read_jsonl(path)
     records: list[dict[str, Any]] = []
-    notes: list[str] = []
-    other = 0
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            obj = json.loads(line)
-        except json.JSONDecodeError:
-            torn = i == last and not text.endswith("\n")
-            notes.append(f"{path}: line {i + 1}: {'torn last line' if torn else 'invalid JSON'} skipped")
-            continue
-        if isinstance(obj, dict) and isinstance(obj.get("spec"), Mapping):
+    notes = [f"{path}: line {i}: {why} skipped" for i, why in read.skipped if why != NOT_OBJECT]
+    other = len(read.skipped) - len(notes)
+    for i, obj in zip(read.line_numbers, read.rows, strict=True):
+        if isinstance(obj.get("spec"), Mapping):
             obj = {**obj["spec"], **{k: v for k, v in obj.items() if k != "spec"}}
-        if not isinstance(obj, dict) or "condition" not in obj or "success" not in obj:
+        if "condition" not in obj or "success" not in obj:
             other += 1
             continue
-        obj["_line"] = i + 1
+        obj["_line"] = i
         records.append(obj)
     if other and records:
         notes.append(f"{path}: {other} line(s) without 'condition'/'success' skipped")

@@ -66,7 +66,6 @@ from lightning_vrob.sim.rollout.records import (
     check_train_overlap,
     episode_key,
     load_results,
-    read_jsonl,
 )
 from lightning_vrob.sim.rollout.runner import (
     RolloutOptions,
@@ -114,7 +113,6 @@ __all__ = [
     "check_train_overlap",
     "episode_key",
     "load_results",
-    "read_jsonl",
     "run_episodes",
     "success_rate",
     "summarize",

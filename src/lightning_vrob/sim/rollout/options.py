@@ -156,7 +156,9 @@ class RolloutOptions:
             "mesh_detail": self.mesh_detail,
         }
 
-    def check_instructions(self, specs: Iterable[Any]) -> str:
+    def check_instructions(
+        self, specs: Iterable[Any], *, what: str = "run_episodes", flag: str = "on_instruction_mismatch"
+    ) -> str:
         """The instruction convention the episodes run with, after checking them against ``train_instructions``.
 
         Only LIBERO suites' tasks are looked up (their names and BDDL instructions, no env is built); a run that
@@ -179,7 +181,7 @@ class RolloutOptions:
                 evaluated,
                 self.train_instructions,
                 self.on_instruction_mismatch,
-                what="run_episodes",
-                flag="on_instruction_mismatch",
+                what=what,
+                flag=flag,
             )
         return source

@@ -11,9 +11,8 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from lightning_vrob._checks import is_int
+from lightning_vrob._jsonio import read_jsonl, to_json_value
 from lightning_vrob.conditions import parse_condition
 
 EpisodeKey = tuple[Any, ...]
@@ -157,7 +156,7 @@ class EpisodeResult:
         d = asdict(self)
         if self.variant is None:
             del d["variant"]  # results of every other condition keep the layout they always had
-        return json.dumps(d, default=_json_default)
+        return json.dumps(to_json_value(d))
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> EpisodeResult:
@@ -182,16 +181,6 @@ class RolloutContext:
     worker_pid: int
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
-
-
 def episode_key(obj: Any) -> EpisodeKey:
     """The :data:`EpisodeKey` of an :class:`EpisodeSpec`, an :class:`EpisodeResult` or a
     :class:`~lightning_vrob.metrics.EpisodeRecord` (their fields as attributes; a record's unknown ``task_id`` and
@@ -209,30 +198,10 @@ def episode_key(obj: Any) -> EpisodeKey:
     ) + ((str(variant),) if (variant := getattr(obj, "variant", None)) is not None else ())
 
 
-def read_jsonl(path: str | os.PathLike) -> list[dict[str, Any]]:
-    """The JSON objects of a JSONL file; lines that do not parse (a torn last line after a kill) are skipped."""
-    p = Path(path)
-    if not p.exists():
-        return []
-    out = []
-    with open(p, encoding="utf-8") as fh:
-        for line in fh:
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                obj = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if isinstance(obj, dict):
-                out.append(obj)
-    return out
-
-
 def load_results(path: str | os.PathLike) -> list[EpisodeResult]:
     """Read a results JSONL file; malformed lines (a torn last line after a kill) are skipped."""
     out = []
-    for d in read_jsonl(path):
+    for d in read_jsonl(path).rows:
         try:
             out.append(EpisodeResult.from_dict(d))
         except TypeError:
@@ -276,7 +245,7 @@ class JsonlLog:
         if isinstance(record, EpisodeResult):
             self.append_line(record.to_json())
         else:
-            self.append_line(json.dumps(dict(record), default=_json_default))
+            self.append_line(json.dumps(to_json_value(dict(record))))
 
 
 def _own_start(variant: str) -> bool:

@@ -7,8 +7,9 @@ from typing import Any
 
 import numpy as np
 
+from lightning_vrob._jsonio import to_json_value
 from lightning_vrob.sim._mujoco import id2name, name2id
-from lightning_vrob.sim.shifts.base import Shift, model_set, register_shift, to_jsonable, unwrap
+from lightning_vrob.sim.shifts.base import Shift, model_set, register_shift, unwrap
 
 __all__ = ["BACKGROUND_MATERIALS", "BACKGROUND_TABLE", "BackgroundShift"]
 
@@ -98,4 +99,4 @@ class BackgroundShift(Shift):
                     entry["texture"] = id2name(model, "mjOBJ_TEXTURE", new)
             applied[mat_name] = entry
         sim.forward()
-        self._params = to_jsonable({"materials": applied})
+        self._params = to_json_value({"materials": applied}, ndigits=6)

@@ -264,22 +264,6 @@ class Shift(abc.ABC):
         return f"{type(self).__name__}(severity={self.severity}, seed={self.seed})"
 
 
-def to_jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [to_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return [to_jsonable(v) for v in value.tolist()]
-    if isinstance(value, (np.floating, float)):
-        return round(float(value), 6)
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
-    return value
-
-
 def reset_controller(robot: Any) -> None:
     """Make the arm controller hold the current joint configuration (goal pose and nullspace posture)."""
     ctrl = robot.controller

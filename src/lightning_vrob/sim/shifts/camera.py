@@ -7,8 +7,9 @@ from typing import Any
 
 import numpy as np
 
+from lightning_vrob._jsonio import to_json_value
 from lightning_vrob.sim._mujoco import mat_to_quat_wxyz, name2id, quat_wxyz_to_mat, rot_about
-from lightning_vrob.sim.shifts.base import Shift, model_set, register_shift, signed, to_jsonable, unwrap
+from lightning_vrob.sim.shifts.base import Shift, model_set, register_shift, signed, unwrap
 
 __all__ = ["CAMERA_TABLE", "CameraShift"]
 
@@ -127,7 +128,7 @@ class CameraShift(Shift):
         model_set(model, "cam_pos", cid, b_rot.T @ (new_pos_w - b_pos))
         model_set(model, "cam_quat", cid, mat_to_quat_wxyz(b_rot.T @ new_rot_w))
         sim.forward()
-        self._params = to_jsonable({"camera": self.camera, **params, "pivot": pivot, "pos": new_pos_w})
+        self._params = to_json_value({"camera": self.camera, **params, "pivot": pivot, "pos": new_pos_w}, ndigits=6)
 
 
 def _objects_centroid(inner: Any) -> np.ndarray | None:

@@ -8,8 +8,9 @@ from typing import Any
 import numpy as np
 
 from lightning_vrob._checks import is_int
+from lightning_vrob._jsonio import to_json_value
 from lightning_vrob.sim._mujoco import name2id, object_penetrations
-from lightning_vrob.sim.shifts.base import Shift, mujoco, register_shift, reset_controller, signed, to_jsonable, unwrap
+from lightning_vrob.sim.shifts.base import Shift, mujoco, register_shift, reset_controller, signed, unwrap
 
 __all__ = ["LAYOUT_TABLE", "LayoutShift"]
 
@@ -92,7 +93,9 @@ class LayoutShift(Shift):
             bid = name2id(model, "mjOBJ_BODY", obj.root_body)
             if name in moved and bid >= 0 and moved[name] is not None:
                 moved[name]["xy_after_settle"] = np.array(data.xpos[bid][:2])
-        self._params = to_jsonable({"objects": moved, "settle_steps": self.settle_steps, "distractors_added": 0})
+        self._params = to_json_value(
+            {"objects": moved, "settle_steps": self.settle_steps, "distractors_added": 0}, ndigits=6
+        )
 
     def _settle(self, inner: Any) -> None:
         """Run the physics for ``settle_steps`` control periods holding the robot still."""

@@ -7,8 +7,9 @@ from typing import Any
 
 import numpy as np
 
+from lightning_vrob._jsonio import to_json_value
 from lightning_vrob.sim._mujoco import rot_about
-from lightning_vrob.sim.shifts.base import Shift, model_set, register_shift, signed, to_jsonable, unwrap
+from lightning_vrob.sim.shifts.base import Shift, model_set, register_shift, signed, unwrap
 
 __all__ = ["LIGHT_TABLE", "LightShift"]
 
@@ -65,7 +66,7 @@ class LightShift(Shift):
             model_set(model, "light_castshadow", i, shadows)
             lights.append({"diffuse": diffuse, "ambient": amb, "specular": spec, "dir": new_d})
         sim.forward()
-        self._params = to_jsonable(
+        self._params = to_json_value(
             {
                 "diffuse_gain": gain,
                 "tint": tint,
@@ -73,5 +74,6 @@ class LightShift(Shift):
                 "specular_delta": specular,
                 "shadows": shadows,
                 "lights": lights,
-            }
+            },
+            ndigits=6,
         )

@@ -7,8 +7,9 @@ from typing import Any
 import numpy as np
 
 from lightning_vrob._checks import is_int
+from lightning_vrob._jsonio import to_json_value
 from lightning_vrob.sim._mujoco import id2name, name2id, penetrating_pairs
-from lightning_vrob.sim.shifts.base import Shift, register_shift, reset_controller, signed, to_jsonable, unwrap
+from lightning_vrob.sim.shifts.base import Shift, register_shift, reset_controller, signed, unwrap
 
 __all__ = ["ROBOT_TABLE", "RobotInitShift"]
 
@@ -75,13 +76,14 @@ class RobotInitShift(Shift):
         sim.data.qacc_warmstart[:] = 0.0
         sim.forward()
         reset_controller(robot)
-        self._params = to_jsonable(
+        self._params = to_json_value(
             {
                 "joint_offsets": applied,
                 "tries": tries,
                 "placed": bool(np.any(applied != 0)),
                 "qpos": sim.data.qpos[qidx],
-            }
+            },
+            ndigits=6,
         )
 
 
