@@ -103,3 +103,41 @@ def test_callback_logs_official_axes_and_their_total_apart_from_runtime_shifts(t
     assert table.loc[run.name, "Original"] == 100.0
     plain = success_table([run])  # the runtime-shift table never counts official variants
     assert plain[["Camera", "Robot", "Total"]].isna().all(axis=None)
+
+
+def test_fresh_placements_are_their_own_episodes_and_held_out() -> None:
+    fresh = EpisodeSpec("libero_spatial", 0, 3, start="fresh")
+    fixed = EpisodeSpec("libero_spatial", 0, 3)
+    assert fresh.key == fixed.key + "/fresh" and episode_key(fresh) != episode_key(fixed)
+    assert check_train_overlap([fresh], {("libero_spatial", 0, 3)}) == []  # no fixed init state, no demo's start
+    res = EpisodeResult.failed(fresh, "x")
+    assert json.loads(res.to_json())["start"] == "fresh" and "start" not in json.loads(
+        EpisodeResult.failed(fixed, "x").to_json()
+    )
+    assert EpisodeResult.from_dict(json.loads(res.to_json())).spec == fresh
+    with pytest.raises(ValueError, match="start: expected 'fixed' or 'fresh'"):
+        EpisodeSpec("libero_spatial", 0, 3, start="random")
+    with pytest.raises(ValueError, match="start: an official LIBERO-Plus variant"):
+        EpisodeSpec("libero_spatial", 0, 0, "liberoplus_camera", variant=CAM, start="fresh")
+
+
+@pytest.mark.sim
+def test_fresh_placements_are_seeded_and_unlike_any_fixed_init_state() -> None:
+    import numpy as np
+
+    from lightning_vrob.sim.envs import make_env
+
+    env = make_env("libero_spatial", 0, render=False, wait_steps=0)
+    try:
+        states = []
+        for seed in (5, 5, 6):
+            env.reset(None, placement_seed=seed)
+            states.append(env.get_state()[1:])  # without the time
+        np.testing.assert_array_equal(states[0], states[1])
+        assert not np.array_equal(states[0], states[2])
+        fixed = env.init_states[:, 1:]
+        assert np.abs(fixed - states[0]).max(axis=1).min() > 1e-3  # none of the 50 benchmark init states
+        with pytest.raises(ValueError, match="placement_seed: give it with init_state=None"):
+            env.reset(0, placement_seed=1)
+    finally:
+        env.close()

@@ -92,6 +92,8 @@ class EpisodeRecord:
         attempts: how many times the episode was started.
         mesh_detail: render detail of the frames (``"full"`` or ``"faces<=N"``).
         variant: the official LIBERO-Plus task of a ``liberoplus_<axis>`` episode, else None (then not written).
+        start: ``"fixed"`` (a benchmark init state; not written) or ``"fresh"`` (a placement sampled by LIBERO's
+            initializer, seeded by ``init_state``).
         crashed: no outcome (a non-empty ``error``, or ``crashed`` true in the input): left out of success rates.
         plan_index: the episode's index in the closed-loop callback's plan (None outside the callback).
         global_step: the training step that was evaluated (None outside the callback).
@@ -123,6 +125,7 @@ class EpisodeRecord:
     attempts: int = 1
     mesh_detail: str = "full"
     variant: str | None = None
+    start: str = "fixed"
     crashed: bool = False
     plan_index: int | None = None
     global_step: int | None = None
@@ -180,6 +183,7 @@ class EpisodeRecord:
             attempts=1 if attempts is None else attempts,
             mesh_detail=str(d.get("mesh_detail") or "full"),
             variant=None if d.get("variant") is None else str(d["variant"]),
+            start=str(d.get("start") or "fixed"),
             crashed=crashed,
             plan_index=opt_int("plan_index"),
             global_step=opt_int("global_step"),
@@ -217,6 +221,8 @@ class EpisodeRecord:
         out["shift"] = None if self.shift is None else dict(self.shift)
         if self.variant is None:
             del out["variant"]  # episodes of every other condition keep the layout they always had
+        if self.start == "fixed":
+            del out["start"]
         return {**out, **{k: v for k, v in self.extra.items() if k not in out}}
 
     def to_json(self) -> str:

@@ -47,12 +47,14 @@ ROLLOUT_FIELDS: tuple[str, ...] = (
     "error",
     "global_step",
     "variant",
+    "start",
 )
 """Episode fields kept from the JSONL records (missing ones are null)."""
 
-EPISODE_KEY: tuple[str, ...] = ("suite", "task_id", "init_state", "seed", "severity", "variant")
+EPISODE_KEY: tuple[str, ...] = ("suite", "task_id", "init_state", "seed", "severity", "variant", "start")
 """Fields that identify one episode of the plan across conditions (and across runs evaluated on one plan); the
-``variant`` is None except for LIBERO-Plus's official variants, where it names the task."""
+``variant`` is None except for LIBERO-Plus's official variants, where it names the task; ``start`` is None or
+``"fixed"`` for a benchmark init state, ``"fresh"`` for a sampled placement."""
 
 _DEDUPE_KEY = (*EPISODE_KEY, "condition", "global_step")
 _PATH_STEP = re.compile(r"(?:^|[-_])step=(\d+)(?:$|[-_.])")

@@ -335,6 +335,7 @@ class SimEnv:
         seed: int = 0,
         shift: Any = None,
         wait_steps: int | None = None,
+        placement_seed: int | None = None,
     ) -> dict[str, Any]:
         """Start an episode: reset, set the init state, apply the shift, run the no-op wait steps.
 
@@ -345,6 +346,8 @@ class SimEnv:
                 placement sampler.
             shift: an :class:`EnvShift`-like object, or None for the clean env.
             wait_steps: no-op steps (default: the adapter's ``wait_steps``, 10).
+            placement_seed: with ``init_state=None``, seeds robosuite's placement sampler (LIBERO's own placement
+                initializer) instead of ``seed``: a fresh start, reproducible, that no fixed init state has.
 
         Returns:
             The robosuite observation dict (proprio and object poses, no images).
@@ -365,8 +368,14 @@ class SimEnv:
             self.close()
             self._open()
         self._fresh = False
+        if placement_seed is not None and init_state is not None:
+            raise ValueError(f"placement_seed: give it with init_state=None, got init_state={init_state!r}")
+        if placement_seed is not None and not is_int(placement_seed, 0, numpy=True):
+            raise ValueError(f"placement_seed: expected None or an int >= 0, got {placement_seed!r}")
         resolved = self.resolve_init_state(init_state)
-        if resolved is None and isinstance(init_state, (int, np.integer)):
+        if placement_seed is not None:
+            np.random.seed(int(placement_seed) % (2**32))
+        elif resolved is None and isinstance(init_state, (int, np.integer)):
             np.random.seed(int(init_state))
         else:
             np.random.seed(int(seed) % (2**32))

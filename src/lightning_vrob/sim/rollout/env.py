@@ -175,7 +175,11 @@ class ChunkedEpisodeEnv(_EnvBase):  # type: ignore[misc]
         self._shift = _make_shift(spec)
         self._video = bool(opts.get("video", False))
         t0 = time.perf_counter()
-        env.reset(spec.init_state, seed=spec.seed if seed is None else int(seed), shift=self._shift)
+        seed = spec.seed if seed is None else int(seed)
+        if spec.start == "fresh":  # LIBERO's own placement initializer, seeded by the spec's init_state
+            env.reset(None, seed=seed, placement_seed=spec.init_state, shift=self._shift)
+        else:
+            env.reset(spec.init_state, seed=seed, shift=self._shift)
         self.timing["reset"] += time.perf_counter() - t0
         self._limit = env.max_steps if self.max_steps_override is None else int(self.max_steps_override)
         self._obs = self._observe()

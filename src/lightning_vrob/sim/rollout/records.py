@@ -36,6 +36,9 @@ class EpisodeSpec:
         variant: the official LIBERO-Plus task (its name, e.g. ``"..._view_0_0_100_2_352_initstate_0"``) of a
             ``liberoplus_<axis>`` condition, whose base task is ``task_id`` of ``suite``; None for every other
             condition. ``init_state`` is then the index in the variant's own init states (the benchmark runs 0).
+        start: ``"fixed"`` (default): ``init_state`` indexes the task's fixed init states (LIBERO's 50 per task);
+            ``"fresh"``: the objects are placed by LIBERO's own placement initializer seeded with ``init_state``, a
+            start no fixed init state (and so no demo) has: held-out by construction, recorded in the key.
     """
 
     suite: str
@@ -45,6 +48,7 @@ class EpisodeSpec:
     seed: int = 0
     severity: int | None = None
     variant: str | None = None
+    start: str = "fixed"
 
     def __post_init__(self) -> None:
         if not isinstance(self.suite, str) or not self.suite:
@@ -55,6 +59,10 @@ class EpisodeSpec:
                 raise ValueError(f"{name}: expected an int >= 0, got {v!r}")
         if self.severity is not None and not is_int(self.severity, 1, 5, numpy=True):
             raise ValueError(f"severity: expected None or an int in 1..5, got {self.severity!r}")
+        if self.start not in ("fixed", "fresh"):
+            raise ValueError(f"start: expected 'fixed' or 'fresh', got {self.start!r}")
+        if self.start == "fresh" and self.variant is not None:
+            raise ValueError("start: an official LIBERO-Plus variant runs from its own init states ('fixed')")
         cond = parse_condition(self.condition)
         if cond.is_official and (not isinstance(self.variant, str) or not self.variant):
             raise ValueError(
@@ -83,6 +91,7 @@ class EpisodeSpec:
         """Unique id used to skip finished episodes on a rerun."""
         sev = "-" if self.severity is None else str(self.severity)
         key = f"{self.suite}/{self.task_id}/{self.init_state}/{self.condition}/{sev}/{self.seed}"
+        key = key if self.start == "fixed" else f"{key}/fresh"
         return key if self.variant is None else f"{key}/{self.variant}"
 
 
@@ -123,12 +132,14 @@ class EpisodeResult:
     attempts: int = 1
     mesh_detail: str = "full"
     variant: str | None = None  # the spec's (an official LIBERO-Plus episode's task)
+    start: str = "fixed"  # the spec's: a fixed init state or a fresh placement
 
     @property
     def spec(self) -> EpisodeSpec:
         return EpisodeSpec(
-            self.suite, self.task_id, self.init_state, self.condition, self.seed, self.severity, self.variant
-        )
+            self.suite, self.task_id, self.init_state, self.condition, self.seed, self.severity, self.variant,
+            self.start,
+        )  # fmt: skip
 
     @property
     def key(self) -> str:
@@ -149,13 +160,15 @@ class EpisodeResult:
         return cls(
             spec.suite, spec.task_id, spec.init_state, spec.condition, spec.seed, spec.severity,
             success=False, steps=steps, wall_s=wall_s, error=error, worker=worker, attempts=attempts,
-            mesh_detail=mesh_detail, variant=spec.variant,
+            mesh_detail=mesh_detail, variant=spec.variant, start=spec.start,
         )  # fmt: skip
 
     def to_json(self) -> str:
         d = asdict(self)
         if self.variant is None:
             del d["variant"]  # results of every other condition keep the layout they always had
+        if self.start == "fixed":
+            del d["start"]  # and of every fixed start
         return json.dumps(to_json_value(d))
 
     @classmethod
@@ -189,13 +202,17 @@ def episode_key(obj: Any) -> EpisodeKey:
         obj = EpisodeSpec.from_dict(obj)
     sev = obj.severity
     return (
-        str(obj.suite),
-        -1 if obj.task_id is None else int(obj.task_id),
-        -1 if obj.init_state is None else int(obj.init_state),
-        str(obj.condition),
-        0 if obj.seed is None else int(obj.seed),
-        None if sev is None else int(sev),
-    ) + ((str(variant),) if (variant := getattr(obj, "variant", None)) is not None else ())
+        (
+            str(obj.suite),
+            -1 if obj.task_id is None else int(obj.task_id),
+            -1 if obj.init_state is None else int(obj.init_state),
+            str(obj.condition),
+            0 if obj.seed is None else int(obj.seed),
+            None if sev is None else int(sev),
+        )
+        + (("fresh",) if getattr(obj, "start", "fixed") == "fresh" else ())
+        + ((str(variant),) if (variant := getattr(obj, "variant", None)) is not None else ())
+    )
 
 
 def load_results(path: str | os.PathLike) -> list[EpisodeResult]:
@@ -286,7 +303,7 @@ def check_train_overlap(
     train = {(str(s), int(t), int(i)) for s, t, i in train_init_states}
     # an official layout variant starts from its own init-state file (other objects, other placements); every other
     # official variant from its base task's (LIBERO-Plus runs init state 0 of it: a training start for many policies)
-    keys = [k for k in map(episode_key, specs) if len(k) < 7 or not _own_start(k[6])]
+    keys = [k for k in map(episode_key, specs) if len(k) < 7 or not (k[6] == "fresh" or _own_start(k[6]))]
     overlap = sorted({k[:3] for k in keys} & train)
     if overlap:
         shown = ", ".join(map(str, overlap[:10])) + (f" ... ({len(overlap)} in all)" if len(overlap) > 10 else "")

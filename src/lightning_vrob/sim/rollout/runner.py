@@ -348,6 +348,7 @@ class RolloutScheduler:
                     success=msg.success, steps=msg.steps, wall_s=float(msg.wall_s), instruction=msg.instruction,
                     video_path=msg.video_path, worker=w.index, shift=msg.shift,
                     attempts=self._attempts.get(w.spec_index, 1), mesh_detail=self._detail, variant=spec.variant,
+                    start=spec.start,
                 )
             )  # fmt: skip
             w.state, w.spec, w.spec_index = State.IDLE, None, -1
