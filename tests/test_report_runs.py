@@ -62,6 +62,7 @@ def _run(tmp_path, name: str, at: bool) -> dict:
             frame_size=64,
             video_episodes=0,
             max_episode_steps=16,
+            instruction_check="warn",  # toy instructions, LIBERO tasks: a pipeline check, knowingly
         ),
     )
 
