@@ -622,22 +622,29 @@ def make_env(
     init_states = libero_init_states(suite, task_id)
 
     def build() -> Any:
-        envs = require_libero()
-        from libero.libero.envs.env_wrapper import ControlEnv
-
-        wrapper = ControlEnv(
-            bddl_file_name=info.bddl_file,
-            use_camera_obs=False,
-            has_renderer=False,
-            has_offscreen_renderer=False,  # attached after construction, with MSAA already set (see SimEnv)
-            camera_heights=image_size,
-            camera_widths=image_size,
-            hard_reset=False,
-            ignore_done=True,
-            horizon=100_000,
-        )
-        del envs
-        wrapper.env._vrob_deferred_renderer = bool(render)
-        return wrapper.env
+        return build_libero_env(info.bddl_file, image_size, render)
 
     return SimEnv(build, info, init_states=init_states, hard_reset=hard_reset, mesh_detail=mesh_detail, **frames)
+
+
+def build_libero_env(bddl_file: str, image_size: int, render: bool, robots: Sequence[str] = ("Panda",)) -> Any:
+    """LIBERO's env of one BDDL file, as :class:`SimEnv` builds it (its ``build`` callable; also the official
+    LIBERO-Plus variants'): no camera observables, no renderer yet (attached after construction, with MSAA already
+    set), soft resets, no episode end of robosuite's own."""
+    require_libero()
+    from libero.libero.envs.env_wrapper import ControlEnv
+
+    wrapper = ControlEnv(
+        bddl_file_name=str(bddl_file),
+        robots=list(robots),
+        use_camera_obs=False,
+        has_renderer=False,
+        has_offscreen_renderer=False,
+        camera_heights=image_size,
+        camera_widths=image_size,
+        hard_reset=False,
+        ignore_done=True,
+        horizon=100_000,
+    )
+    wrapper.env._vrob_deferred_renderer = bool(render)
+    return wrapper.env

@@ -288,9 +288,9 @@ def make_liberoplus_env(
         ValueError: ``task`` is not a LiberoPlusTask, or its axis needs the benchmark's ``assets.zip``.
         FileNotFoundError: its BDDL or init-state file is missing.
     """
-    from lightning_vrob.sim.envs import NUM_WAIT_STEPS, SimEnv
+    from lightning_vrob.sim.envs import NUM_WAIT_STEPS, SimEnv, build_libero_env
     from lightning_vrob.sim.liberoplus import liberoplus_root
-    from lightning_vrob.sim.tasks import SUITE_MAX_STEPS, TaskInfo, require_libero
+    from lightning_vrob.sim.tasks import SUITE_MAX_STEPS, TaskInfo
 
     if not isinstance(task, LiberoPlusTask):
         raise ValueError(f"task: expected a LiberoPlusTask (see liberoplus_tasks), got {type(task).__name__}")
@@ -319,24 +319,8 @@ def make_liberoplus_env(
     )
 
     def build() -> Any:
-        require_libero()
-        from libero.libero.envs.env_wrapper import ControlEnv
-
         with _agentview_authored_as(view):
-            wrapper = ControlEnv(
-                bddl_file_name=str(task.bddl_file),
-                robots=[robot],
-                use_camera_obs=False,
-                has_renderer=False,
-                has_offscreen_renderer=False,
-                camera_heights=image_size,
-                camera_widths=image_size,
-                hard_reset=False,
-                ignore_done=True,
-                horizon=100_000,
-            )
-        wrapper.env._vrob_deferred_renderer = bool(render)
-        return wrapper.env
+            return build_libero_env(str(task.bddl_file), image_size, render, robots=(robot,))
 
     frames: dict[str, Any] = {"image_size": image_size, "cameras": cameras, "fast_render": fast_render}
     frames["wait_steps"] = NUM_WAIT_STEPS if wait_steps is None else wait_steps
