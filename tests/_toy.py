@@ -346,3 +346,19 @@ if __name__ == "__main__":  # pragma: no cover
         _ddp_main(sys.argv[2])
     else:
         raise SystemExit("usage: python tests/_toy.py ddp OUT_DIR")
+
+
+class PooledViewDataModule(L.LightningDataModule):
+    """:class:`PooledViewData` as a datamodule (for the command line, which takes a datamodule by class path)."""
+
+    def __init__(self, n: int = 32, batch_size: int = 8) -> None:
+        super().__init__()
+        self.n, self.batch_size = n, batch_size
+
+    @override
+    def train_dataloader(self) -> DataLoader:
+        return DataLoader(PooledViewData(self.n), batch_size=self.batch_size)
+
+    @override
+    def val_dataloader(self) -> DataLoader:
+        return DataLoader(PooledViewData(self.n), batch_size=self.batch_size)

@@ -178,6 +178,8 @@ def test_dry_run_from_the_command_line_exits_zero(tmp_path):
         ("--data.normalization", "minmax", "--data.normalization: expected one of"),
         ("--rollout.action_horizon", "9", "--rollout.action_horizon: expected 1..model.chunk_len=8"),
         ("--swap.prob", "0.5", "--swap.prob: swap_prob: at_prob + swap_prob must be <= 1"),
+        ("--rollout.official_variants", "some", "--rollout.official_variants: expected null, all or an int >= 1"),
+        ("--rollout.official_axes", "[camera,weather]", "--rollout.official_axes: expected axes from"),
     ],
 )
 def test_dry_run_names_a_bad_option(capsys, option, value, message):
@@ -352,3 +354,22 @@ def test_generated_demos_read_episodes_per_task_even_when_the_cache_holds_more(t
         from lightning_vrob.data import MultiViewDataModule
 
         MultiViewDataModule(cached, max_episodes_per_file=-1)
+
+
+@pytest.mark.sim
+def test_rollout_official_variants_at_every_checkpoint_and_the_full_set_at_the_end(tmp_path):
+    from lightning_vrob.callbacks import ClosedLoopEvalCallback
+    from lightning_vrob.recipe import FastATConfig, ProbeConfig, RolloutConfig, TrainConfig, ViewSwapConfig
+    from lightning_vrob.recipe.build import build_callbacks
+    from lightning_vrob.sim.liberoplus_env import plan_liberoplus_variants
+
+    rollout = RolloutConfig(enabled=True, suites=["libero_spatial"], tasks=[0], conditions=["clean"],
+                            official_variants=2, official_final=True, official_axes=["camera", "noise"])  # fmt: skip
+    cbs = build_callbacks(FastATConfig(), ViewSwapConfig(), ProbeConfig(enabled=False), rollout,
+                          TrainConfig(max_steps=40, val_every_n_steps=10), tmp_path, eval_init_states=[30])  # fmt: skip
+    every, final = [c for c in cbs if isinstance(c, ClosedLoopEvalCallback)]
+    assert [s.condition for s in every.plan] == ["clean"] + ["liberoplus_camera"] * 2 + ["liberoplus_noise"] * 2
+    assert every.official_plan["per_axis"] == 2 and final.official_plan["per_axis"] is None
+    full = plan_liberoplus_variants("libero_spatial", [0], ["camera", "noise"])
+    assert [s.variant for s in final.plan] == [t.name for t in full.tasks] and final.metrics_prefix.endswith("/final")
+    assert final._every_n_steps == 40  # once, at the last step

@@ -24,7 +24,7 @@ from typing import Any
 
 from lightning.pytorch.utilities import rank_zero_warn
 
-from lightning_vrob._jsonio import read_jsonl
+from lightning_vrob._jsonio import read_jsonl, to_json_value
 from lightning_vrob.metrics import EpisodeRecord, EvalSummary
 
 PARTIAL_GLOB = "episodes.partial.rank*.jsonl"
@@ -96,6 +96,11 @@ def _write_atomic(path: Path, text: str) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def write_json(path: Path, value: Any) -> None:
+    """Write a JSON document atomically (``to_json_value`` coercion)."""
+    _write_atomic(path, json.dumps(to_json_value(value), indent=1) + "\n")
 
 
 def write_records(eval_dir: Path, records: Sequence[EpisodeRecord]) -> None:

@@ -7,9 +7,9 @@ from typing import Any
 
 from lightning_vrob._checks import is_int
 from lightning_vrob.callbacks._schedule import mix_seed
-from lightning_vrob.conditions import LIBERO_SUITES, parse_condition
+from lightning_vrob.conditions import LIBERO_SUITES, SHIFT_AXES, parse_condition
 
-__all__ = ["DEFAULT_CONDITIONS", "build_episode_plan"]
+__all__ = ["DEFAULT_CONDITIONS", "build_episode_plan", "official_variant_plan"]
 
 DEFAULT_CONDITIONS: tuple[str, ...] = ("clean", "blackout_third", "blackout_wrist")
 """Default plan conditions: enough for the collapse index and the regime."""
@@ -90,3 +90,42 @@ def build_episode_plan(
                         )
                     )
     return plan
+
+
+def official_variant_plan(
+    suites: Sequence[str],
+    task_ids: Sequence[int] | Mapping[str, Sequence[int]],
+    variants: int | str,
+    axes: Sequence[str] = SHIFT_AXES,
+    *,
+    seed: int = 0,
+) -> tuple[list[Any], dict[str, Any]]:
+    """LIBERO-Plus's official variants of the given tasks as episodes, and what ``plan.json`` records of them.
+
+    Args:
+        suites: suite names.
+        task_ids: the (trained) tasks whose variants run, for every suite or per suite.
+        variants: ``"all"`` (every runnable variant: the benchmark's full set) or ``N`` (a stratified subsample of at
+            most N per axis and suite, drawn with ``seed``: the same variants at every evaluation).
+        axes: the axes (light and background are counted as skipped: they need LIBERO-Plus's ``assets.zip``).
+        seed: the subsample's and the episodes' seed.
+
+    Returns:
+        The episodes (one per variant, condition ``liberoplus_<axis>``; :meth:`VariantPlan.specs
+        <lightning_vrob.sim.liberoplus_env.VariantPlan.specs>`) and :meth:`VariantPlan.summary
+        <lightning_vrob.sim.liberoplus_env.VariantPlan.summary>` with ``per_axis`` and ``seed`` added.
+
+    Raises:
+        ValueError: a bad ``variants`` or axis (the message names it); FileNotFoundError: no LIBERO-Plus files.
+    """
+    if variants != "all" and not is_int(variants, 1):
+        raise ValueError(f"official_variants: expected None, 'all' or an int >= 1, got {variants!r}")
+    if isinstance(axes, str) or not axes or any(a not in SHIFT_AXES for a in axes):
+        raise ValueError(f"official_axes: expected a non-empty sequence of axes from {list(SHIFT_AXES)}, got {axes!r}")
+    from lightning_vrob.sim.liberoplus_env import plan_liberoplus_variants
+
+    plan = plan_liberoplus_variants(
+        suites, task_ids if isinstance(task_ids, Mapping) else list(task_ids), axes,
+        per_axis=None if variants == "all" else int(variants), seed=seed,
+    )  # fmt: skip
+    return plan.specs(seed), {"per_axis": None if variants == "all" else int(variants), "seed": seed, **plan.summary()}

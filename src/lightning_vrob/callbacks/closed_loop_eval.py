@@ -29,8 +29,8 @@ from typing_extensions import override
 from lightning_vrob._checks import is_int, is_real
 from lightning_vrob.callbacks import _closed_loop_files as files
 from lightning_vrob.callbacks._common import NamedCallback, warn_if_metrics_collide
-from lightning_vrob.callbacks._episode_plan import DEFAULT_CONDITIONS, build_episode_plan
-from lightning_vrob.conditions import LIBERO_SUITES
+from lightning_vrob.callbacks._episode_plan import DEFAULT_CONDITIONS, build_episode_plan, official_variant_plan
+from lightning_vrob.conditions import LIBERO_SUITES, SHIFT_AXES
 from lightning_vrob.metrics import (
     DEFAULT_SUFFICIENT_RATIO,
     EpisodeRecord,
@@ -109,6 +109,15 @@ class ClosedLoopEvalCallback(NamedCallback):
             init states the policy did not train on (see ``train_overlap``).
         conditions: condition names (see the module docstring).
         specs: an explicit plan (``EpisodeSpec`` objects, or mappings of their fields) instead of the product above.
+        official_variants: also evaluate LIBERO-Plus's official variants of ``suites`` x ``task_ids`` (the trained
+            tasks), one episode each (the benchmark's protocol): ``"all"`` (the full runnable set, e.g. as final
+            conditions) or ``N``, a stratified seeded subsample of at most N per axis and suite, the same at every
+            evaluation. Their conditions are ``liberoplus_<axis>``; with them ``conditions`` may be empty. What ran
+            and what was skipped (light and background need LIBERO-Plus's ``assets.zip``; layout variants with objects
+            LIBERO lacks) is in :attr:`official_plan` and each evaluation folder's ``plan.json``. Needs the
+            ``liberoplus`` extra. A variant starts from its base task's init state 0 (layout ones from their own
+            files), often a training start: ``train_overlap`` decides.
+        official_axes: the axes of ``official_variants`` (default all seven).
         every_n_epochs: evaluate at validations of epochs with ``(epoch + 1) % every_n_epochs == 0`` (once per
             epoch). Give ``None`` to use ``every_n_steps`` alone.
         every_n_steps: evaluate at the first validation after each multiple of ``every_n_steps`` optimiser
@@ -188,6 +197,8 @@ class ClosedLoopEvalCallback(NamedCallback):
         conditions: Sequence[str] = DEFAULT_CONDITIONS,
         *,
         specs: Sequence[Any] | None = None,
+        official_variants: int | str | None = None,
+        official_axes: Sequence[str] = SHIFT_AXES,
         every_n_epochs: int | None = 1,
         every_n_steps: int | None = None,
         runner: Runner | None = None,
@@ -264,8 +275,22 @@ class ClosedLoopEvalCallback(NamedCallback):
             for i, s in enumerate(self._plan):
                 if not isinstance(s, EpisodeSpec):
                     raise ValueError(f"specs[{i}]: expected an EpisodeSpec (or a mapping of its fields), got {s!r}")
-        else:
+        elif official_variants is None or (conditions and not isinstance(conditions, str)):
             self._plan = build_episode_plan(suites, task_ids, init_states, conditions, seed=seed, severity=severity)
+        else:
+            self._plan = []
+        self.official_plan: dict[str, Any] | None = None
+        """With ``official_variants``: the variants run per axis, those available and the skipped ones by reason."""
+        if official_variants is not None:
+            variant_specs, self.official_plan = official_variant_plan(
+                suites, task_ids, official_variants, official_axes, seed=seed
+            )
+            if not variant_specs:
+                raise ValueError(
+                    f"official_variants: no runnable LIBERO-Plus variant of suites {list(suites)} and task_ids "
+                    f"{task_ids!r} on axes {list(official_axes)}; skipped: {self.official_plan['skipped']}"
+                )
+            self._plan += variant_specs
         self._keys = [_episode_key(s) for s in self._plan]
         # the render detail defines the evaluation too: a folder of another detail's records is never resumed (the
         # full detail adds nothing, so folders and checkpoints written before the option existed still match)
@@ -617,6 +642,8 @@ class ClosedLoopEvalCallback(NamedCallback):
 
     def _write(self, trainer: L.Trainer, eval_dir: Path, summary: EvalSummary, records: list[EpisodeRecord]) -> None:
         files.write_records(eval_dir, records)
+        if self.official_plan is not None:
+            files.write_json(eval_dir / "plan.json", self.official_plan)
         files.write_summary(eval_dir, summary)  # last: marks the evaluation finished
         images: dict[str, Path] = {}
         if self._plots:

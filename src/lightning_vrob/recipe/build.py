@@ -20,7 +20,7 @@ from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelChec
 
 from lightning_vrob._cache import cache_root
 from lightning_vrob._checks import is_int
-from lightning_vrob.conditions import ALL_LIBERO_SUITES, parse_condition
+from lightning_vrob.conditions import ALL_LIBERO_SUITES, SHIFT_AXES, parse_condition
 from lightning_vrob.recipe._common import RecipeConfigError, _fail, resolve_path  # noqa: F401 - re-exported
 from lightning_vrob.recipe.backbone import hf_cache_dir, hub_offline, locate_backbone, probe_hub  # noqa: F401
 from lightning_vrob.recipe.config import (
@@ -173,6 +173,12 @@ def _check_rollout(rollout: RolloutConfig, chunk_len: int) -> None:
         raise _fail("rollout.final_conditions", f"{sorted(dup)} are already in rollout.conditions")
     if rollout.mesh_detail is not None:
         _check_detail("rollout.mesh_detail", rollout.mesh_detail)
+    if rollout.official_variants not in (None, "all") and not is_int(rollout.official_variants, 1):
+        raise _fail(
+            "rollout.official_variants", f"expected null, all or an int >= 1, got {rollout.official_variants!r}"
+        )
+    if not rollout.official_axes or any(a not in SHIFT_AXES for a in rollout.official_axes):
+        raise _fail("rollout.official_axes", f"expected axes from {list(SHIFT_AXES)}, got {rollout.official_axes!r}")
     if not 1 <= rollout.action_horizon <= chunk_len:
         raise _fail("rollout.action_horizon", f"expected 1..model.chunk_len={chunk_len}, got {rollout.action_horizon}")
 
@@ -471,14 +477,20 @@ def build_callbacks(
                 ClosedLoopEvalCallback(
                     conditions=rollout.conditions,
                     every_n_steps=train.val_every_n_steps * rollout.every_n_validations,
+                    official_variants=rollout.official_variants,
+                    official_axes=rollout.official_axes,
                     **common,
                 )
             )
-        if rollout.final_conditions:
-            with _options_of("rollout", rollout, {**_ROLLOUT_ARGS, "conditions": "final_conditions"}.get):
+        if rollout.final_conditions or rollout.official_final:
+            final_args = {**_ROLLOUT_ARGS, "conditions": "final_conditions", "official_variants": "official_final"}
+            with _options_of("rollout", rollout, final_args.get):
                 cbs.append(
                     ClosedLoopEvalCallback(
                         conditions=rollout.final_conditions,
+                        # the benchmark's full runnable set of the trained tasks, each variant once
+                        official_variants="all" if rollout.official_final else None,
+                        official_axes=rollout.official_axes,
                         every_n_steps=train.max_steps,
                         dirpath=run_dir / "closed_loop_final",
                         # both evaluate at the last step: its keys go under val/rollout/final/..., val/view/final/...

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from lightning_vrob.conditions import LIBERO_SUITES
+from lightning_vrob.conditions import LIBERO_SUITES, SHIFT_AXES
 
 
 @dataclass
@@ -315,6 +315,14 @@ class RolloutConfig:
             interventions ``blackout_<v>``, ``gray_<v>``, ``blur_<v>_<s>``).
         final_conditions: extra conditions evaluated once, at the last step (e.g. blur, shift axes), by a second
             evaluator named ``final`` (its metrics: ``val/rollout/final/<condition>/success``).
+        official_variants: also evaluate LIBERO-Plus's official variants of ``suites`` x ``tasks`` at every rollout
+            validation: ``N``, a seeded stratified subsample of at most N per axis and suite, the same at every
+            checkpoint, or ``all`` (conditions ``liberoplus_<axis>``; needs the ``liberoplus`` extra); null: none.
+        official_final: evaluate every runnable official variant of ``suites`` x ``tasks`` once, at the last step
+            (by the ``final`` evaluator; one episode per variant, the benchmark's protocol).
+        official_axes: the axes of both (light and background need LIBERO-Plus's ``assets.zip`` and are counted as
+            skipped). Non-layout variants start from init state 0 of their task, a start of the recipe's generated
+            demos: give ``train_overlap: warn`` to evaluate them (each evaluation then warns).
         severity: shift severity 1-5 of the shift axes (null: the runner's default, 3).
         num_workers: simulator subprocesses.
         frame_size: rendered frame size fed to the policy.
@@ -348,6 +356,9 @@ class RolloutConfig:
         default_factory=lambda: ["clean", "blackout_third", "blackout_wrist", "blur_third_6", "blur_wrist_6"]
     )
     final_conditions: list[str] = field(default_factory=list)
+    official_variants: int | str | None = None
+    official_final: bool = False
+    official_axes: list[str] = field(default_factory=lambda: list(SHIFT_AXES))
     severity: int | None = None
     num_workers: int = 2
     frame_size: int = 224

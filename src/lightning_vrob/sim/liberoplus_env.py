@@ -374,6 +374,15 @@ class VariantPlan:
             EpisodeSpec(t.suite, _base_task_id(t), 0, f"liberoplus_{t.axis}", seed, variant=t.name) for t in self.tasks
         ]
 
+    def summary(self) -> dict[str, Any]:
+        """What ``plan.json`` records (JSON-ready): the variants run per axis, those available per (axis, suite)
+        before any subsampling, and the skipped ones per (axis, reason)."""
+        return {
+            "variants": dict(Counter(t.axis for t in self.tasks)),
+            "available": {f"{a}/{s}": n for (a, s), n in sorted(self.available.items())},
+            "skipped": [{"axis": a, "reason": r, "n": n} for (a, r), n in sorted(self.skipped.items())],
+        }
+
 
 _NEEDS_ASSETS = "needs LIBERO-Plus's assets.zip (light files, textures): not built by this library"
 _UNKNOWN_OBJECTS = "adds objects LIBERO's env code does not know (LIBERO-Plus's new objects, in its assets.zip)"

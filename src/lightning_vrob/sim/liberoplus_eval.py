@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -91,17 +90,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    ran = Counter(t.axis for t in plan.tasks)
-    summary = {
-        "suite": args.suite, "tasks": args.tasks, "per_axis": args.per_axis, "seed": args.seed,
-        "variants": dict(ran),
-        "available": {f"{a}/{s}": n for (a, s), n in sorted(plan.available.items())},
-        "skipped": [{"axis": a, "reason": r, "n": n} for (a, r), n in sorted(plan.skipped.items())],
-    }  # fmt: skip
+    summary = {"suite": args.suite, "tasks": args.tasks, "per_axis": args.per_axis, "seed": args.seed,
+               **plan.summary()}  # fmt: skip
     tmp = out / "plan.json.tmp"
     tmp.write_text(json.dumps(summary, indent=1))
     os.replace(tmp, out / "plan.json")
-    print(f"{len(plan.tasks)} official variants: {dict(ran)}; skipped: {summary['skipped']}")
+    print(f"{len(plan.tasks)} official variants: {summary['variants']}; skipped: {summary['skipped']}")
     if not plan.tasks:
         return summary
     policy = MultiViewVLAModule.load_from_checkpoint(args.ckpt, map_location="cpu")
