@@ -228,7 +228,7 @@ _DERIVED = {
     "CollapseAlarm": {"low", "high", "name"},  # from probe.alarm_threshold (the band [1 - t, t])
     "ClosedLoopEvalCallback": {
         "task_ids", "init_states", "specs", "every_n_epochs", "every_n_steps", "runner", "runner_kwargs",
-        "dirpath", "seed", "carry_forward", "name",
+        "dirpath", "seed", "carry_forward", "name", "substitution_bank",  # the bank: from the training data
     },
 }  # fmt: skip
 _RENAMED = {

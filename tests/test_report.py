@@ -481,8 +481,11 @@ def test_closed_loop_folders_and_summary_json(study: list) -> None:
 def test_blackout_table_with_gray_intervals_and_collapse_interval(study: list) -> None:
     it = intervention_table(study, resamples=500)
     cols = ["clean", "blackout_third", "blackout_wrist", "gray_third", "gray_wrist", "blur_third_6", "blur_wrist_6"]
-    assert list(it.columns) == [*cols, "collapse_index", "regime"]
+    assert list(it.columns) == [*cols, "collapse_index", "regime", "regime_gray"]  # the regime under gray too
     at = it.loc["direct_at"]
+    # sft: 60 and 45 of clean 80 both >= half: either view suffices when the other is gray, not when it is black
+    assert it.loc["sft", "regime_gray"] == "either_sufficient" and at["regime_gray"] == "wrist_dominant"
+    assert it.loc["third_at", "regime_gray"] == ""  # no gray rollouts
     assert at["blackout_third"] == 85.0 and at["gray_wrist"] == 5.0 and at["regime"] == "wrist_dominant"
     assert at["collapse_index"] == pytest.approx(17 / 18)
     lo, hi = it.attrs["lo"]["direct_at"]["collapse_index"], it.attrs["hi"]["direct_at"]["collapse_index"]

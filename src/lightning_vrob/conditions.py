@@ -10,8 +10,11 @@ A *condition* is what an episode is evaluated under:
   same axis, whose severities and draws are the library's;
 - a *view intervention*, applied to the policy's observation only (:mod:`lightning_vrob.views`):
   ``blackout_<view>`` (the view replaced by zeros), ``gray_<view>`` (the view replaced by its own mean
-  colour: no spatial information, but none of the out-of-distribution contrast of a black frame) and
-  ``blur_<view>_<strength>`` (graded Gaussian blur; strength 0 is the identity).
+  colour: no spatial information, but none of the out-of-distribution contrast of a black frame),
+  ``swap_<view>`` (the view replaced by the same camera's frame of another task's demo at the matching time step,
+  from a fixed seeded bank, :class:`lightning_vrob.sim.rollout.SubstitutionBank`: a plausible but wrong view, what
+  View Swap trains against, so an in-distribution removal) and ``blur_<view>_<strength>`` (graded Gaussian blur;
+  strength 0 is the identity).
 
 Every other module parses names with :func:`parse_condition` and takes the lists from here, so a new
 intervention or axis is one edit in this file (plus its implementation and registration).
@@ -34,6 +37,7 @@ from lightning_vrob._checks import is_real
 __all__ = [
     "ALL_LIBERO_SUITES",
     "OFFICIAL_CONDITIONS",
+    "REMOVAL_KINDS",
     "DEFAULT_BLUR_STRENGTHS",
     "LIBERO_SUITES",
     "SENSOR_NOISE_KINDS",
@@ -60,7 +64,7 @@ SHIFT_AXES: tuple[str, ...] = ("camera", "robot", "language", "light", "backgrou
 OFFICIAL_CONDITIONS: tuple[str, ...] = tuple(f"liberoplus_{a}" for a in SHIFT_AXES)
 """The conditions of LIBERO-Plus's official variants, one per axis (``liberoplus_camera``, ...)."""
 
-VIEW_INTERVENTION_KINDS: tuple[str, ...] = ("blackout", "gray", "blur")
+VIEW_INTERVENTION_KINDS: tuple[str, ...] = ("blackout", "gray", "swap", "blur")
 """Kinds of view intervention (applied to the policy's input, never to the simulator)."""
 
 DEFAULT_BLUR_STRENGTHS: tuple[int, ...] = (0, 6, 8)
@@ -75,7 +79,10 @@ LIBERO_SUITES: tuple[str, ...] = ("libero_spatial", "libero_object", "libero_goa
 ALL_LIBERO_SUITES: tuple[str, ...] = (*LIBERO_SUITES, "libero_90")
 """Every LIBERO suite the simulator adapter can build: :data:`LIBERO_SUITES` plus ``libero_90``."""
 
-_VIEW_RE = re.compile(r"^(blackout|gray)_([a-z]+)$")
+_VIEW_RE = re.compile(r"^(blackout|gray|swap)_([a-z]+)$")
+
+REMOVAL_KINDS: tuple[str, ...] = ("blackout", "gray", "swap")
+"""The view interventions that remove a view's information (a regime and a collapse index can be read under each)."""
 _BLUR_RE = re.compile(r"^blur_([a-z]+)_(\d+(?:\.\d+)?)$")
 
 
@@ -85,7 +92,8 @@ class Condition:
 
     Attributes:
         name: the public name (``"blur_wrist_6"``), as logged in ``val/rollout/<name>/success``.
-        kind: ``clean``, ``shift``, ``official`` or a view-intervention kind (``blackout``, ``gray``, ``blur``).
+        kind: ``clean``, ``shift``, ``official`` or a view-intervention kind (``blackout``, ``gray``, ``swap``,
+            ``blur``).
         view: the intervened view for view interventions, else None.
         strength: the blur strength for ``blur``, else None.
         axis: the shift axis for ``shift`` and ``official``, else None.
@@ -109,7 +117,7 @@ class Condition:
 
     @property
     def is_view_intervention(self) -> bool:
-        """Applied to the policy's observation (black-out, gray-out, blur)."""
+        """Applied to the policy's observation (black-out, gray-out, substitution, blur)."""
         return self.kind in VIEW_INTERVENTION_KINDS
 
 
@@ -134,7 +142,7 @@ def parse_condition(name: str) -> Condition:
             return Condition(name, "blur", m.group(1), float(m.group(2)))
     raise ValueError(
         f"condition: expected 'clean', a shift axis {list(SHIFT_AXES)}, 'liberoplus_<axis>', 'blackout_<view>', "
-        "'gray_<view>' or "
+        "'gray_<view>', 'swap_<view>' or "
         f"'blur_<view>_<strength>' with view in {list(VIEW_NAMES)}, got {name!r}"
     )
 
@@ -169,9 +177,10 @@ def format_strength(strength: float) -> str:
 
 
 def intervention_names(
-    blur_strengths: Sequence[float] = DEFAULT_BLUR_STRENGTHS, *, gray: bool = False
+    blur_strengths: Sequence[float] = DEFAULT_BLUR_STRENGTHS, *, gray: bool = False, swap: bool = False
 ) -> tuple[str, ...]:
-    """The view-intervention names: both black-outs, (both gray-outs,) then graded blur of each view.
+    """The view-intervention names: both black-outs, (both gray-outs,) (both substitutions,) then graded blur of
+    each view.
 
     Example:
         >>> intervention_names((0, 6))
@@ -180,6 +189,8 @@ def intervention_names(
     names = [f"blackout_{v}" for v in VIEW_NAMES]
     if gray:
         names += [f"gray_{v}" for v in VIEW_NAMES]
+    if swap:
+        names += [f"swap_{v}" for v in VIEW_NAMES]
     for s in blur_strengths:
         txt = format_strength(s)
         names += [f"blur_{v}_{txt}" for v in VIEW_NAMES]

@@ -36,7 +36,7 @@ __all__ = ["corruption_pairs", "plot_curves", "plot_probe_scatter", "plot_relian
 
 Interval = tuple[float, float]
 
-_KIND_MARKERS = {"blackout": "s", "gray": "D", "blur": "o"}
+_KIND_MARKERS = {"blackout": "s", "gray": "D", "swap": "^", "blur": "o"}
 _QUADRANTS = (
     (0.02, 0.02, "both needed", "left", "bottom"),
     (0.98, 0.02, "wrist dominant", "right", "bottom"),

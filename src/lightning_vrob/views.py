@@ -3,7 +3,7 @@
 Pure functions on float ``[0, 1]`` image tensors ``(B, 3, H, W)`` and on views dicts
 ``{"third": (B, 3, H, W), "wrist": (B, 3, H, W)}``, deterministic given a ``torch.Generator``. They are used
 for training (:class:`~lightning_vrob.callbacks.view_swap.ViewSwapCallback`), for the controlled view
-interventions of the evaluation (``blackout_<view>``, ``gray_<view>``, ``blur_<view>_<s>``; the names are
+interventions of the evaluation (``blackout_<view>``, ``gray_<view>``, ``swap_<view>``, ``blur_<view>_<s>``; the names are
 parsed by :mod:`lightning_vrob.conditions`) and for the env-side Sensor
 Noise shift (:func:`sensor_noise`, applied to the third-person image only, as LIBERO-Plus does).
 
@@ -50,6 +50,7 @@ __all__ = [
     "parse_intervention",
     "random_derangement",
     "sensor_noise",
+    "substitute_view",
     "swap_views",
 ]
 
@@ -379,10 +380,46 @@ def gray_out(views: Mapping[str, Tensor], view: str) -> dict[str, Tensor]:
     return out
 
 
+def substitute_view(views: Mapping[str, Tensor], view: str, substitute: Tensor | None) -> dict[str, Tensor]:
+    """Replace ``view`` by ``substitute`` (resized, anti-aliased, when its H, W differ); other views are shared.
+
+    Raises:
+        ValueError: unknown view, or ``substitute`` missing or not of the view's batch size and channels.
+
+    Example:
+        >>> import torch
+        >>> v = {"third": torch.rand(2, 3, 8, 8), "wrist": torch.rand(2, 3, 8, 8)}
+        >>> out = substitute_view(v, "wrist", torch.ones(2, 3, 4, 4))
+        >>> tuple(out["wrist"].shape), float(out["wrist"].min()), out["third"] is v["third"]
+        ((2, 3, 8, 8), 1.0, True)
+    """
+    if view not in views:
+        raise ValueError(f"view: unknown view {view!r}; views are {list(_view_order(views))}")
+    x, squeezed = _as_batch(views[view], f"views[{view!r}]")
+    if not isinstance(substitute, Tensor):
+        raise ValueError(
+            f"substitute: swap_{view} needs the replacement frames (a tensor like views[{view!r}]), got "
+            f"{type(substitute).__name__}"
+        )
+    sub = substitute.unsqueeze(0) if squeezed and substitute.dim() == 3 else substitute
+    if sub.dim() != 4 or sub.shape[:2] != x.shape[:2]:
+        raise ValueError(
+            f"substitute: expected shape ({x.shape[0]}, {x.shape[1]}, H, W) for views[{view!r}] of shape "
+            f"{tuple(views[view].shape)}, got {tuple(substitute.shape)}"
+        )
+    sub = sub.to(device=x.device, dtype=x.dtype)
+    if sub.shape[-2:] != x.shape[-2:]:
+        sub = F.interpolate(sub, size=tuple(x.shape[-2:]), mode="bilinear", align_corners=False, antialias=True)
+    out = dict(views)
+    out[view] = sub.squeeze(0) if squeezed else sub
+    return out
+
+
 def parse_intervention(condition: str) -> Condition:
     """:func:`lightning_vrob.conditions.parse_condition`, restricted to what :func:`apply_intervention` applies.
 
-    Accepts ``clean`` and the view interventions (``blackout_<view>``, ``gray_<view>``, ``blur_<view>_<s>``);
+    Accepts ``clean`` and the view interventions (``blackout_<view>``, ``gray_<view>``, ``swap_<view>``,
+    ``blur_<view>_<s>``);
     kept as the validation entry point of the rollout runner.
 
     Raises:
@@ -400,29 +437,34 @@ def parse_intervention(condition: str) -> Condition:
     if cond is None or not (cond.kind == "clean" or cond.is_view_intervention):
         raise ValueError(
             f"condition: unknown view intervention {condition!r}; expected 'clean', "
-            + ", ".join(f"'{k}_{v}'" for k in ("blackout", "gray") for v in VIEW_NAMES)
+            + ", ".join(f"'{k}_{v}'" for k in ("blackout", "gray", "swap") for v in VIEW_NAMES)
             + f", or 'blur_<view>_<strength>' with view in {list(VIEW_NAMES)} "
             "(env shifts such as 'camera' or 'noise' are applied by the simulator)"
         )
     return cond
 
 
-def apply_intervention(views: Mapping[str, Tensor], condition: str) -> dict[str, Tensor]:
+def apply_intervention(
+    views: Mapping[str, Tensor], condition: str, substitute: Tensor | None = None
+) -> dict[str, Tensor]:
     """Apply a view intervention to the policy's observation; the other view is passed through unchanged.
 
     ``blackout_<view>`` zeros the view (:func:`blackout`), ``gray_<view>`` replaces it by its per-image,
-    per-channel mean colour (:func:`gray_out`), ``blur_<view>_<s>`` blurs it with strength ``s``
-    (:func:`gaussian_blur`), ``clean`` changes nothing.
+    per-channel mean colour (:func:`gray_out`), ``swap_<view>`` replaces it by ``substitute`` (the same camera's
+    frame of another episode, resized to the view's size when it differs), ``blur_<view>_<s>`` blurs it with
+    strength ``s`` (:func:`gaussian_blur`), ``clean`` changes nothing.
 
     Args:
         views: ``{"third": (B, 3, H, W), "wrist": (B, 3, H, W)}`` (or (3, H, W) images).
         condition: ``clean`` or a view intervention of :mod:`lightning_vrob.conditions`.
+        substitute: for ``swap_<view>`` only: the replacement frames, shaped like the view (any H, W).
 
     Returns:
         A new dict; untouched views are the same tensor objects.
 
     Raises:
-        ValueError: unknown condition (named in the message) or view missing from ``views``.
+        ValueError: unknown condition (named in the message), view missing from ``views``, ``swap_<view>`` without
+            a ``substitute`` of the view's batch and channels (or one given to another condition).
 
     Example:
         >>> import torch
@@ -432,6 +474,8 @@ def apply_intervention(views: Mapping[str, Tensor], condition: str) -> dict[str,
         (True, 0.0)
     """
     iv = parse_intervention(condition)
+    if substitute is not None and iv.kind != "swap":
+        raise ValueError(f"substitute: only a swap_<view> condition takes one, got it with {condition!r}")
     if iv.kind == "clean":
         return dict(views)
     assert iv.view is not None
@@ -441,6 +485,8 @@ def apply_intervention(views: Mapping[str, Tensor], condition: str) -> dict[str,
         return blackout(views, iv.view)
     if iv.kind == "gray":
         return gray_out(views, iv.view)
+    if iv.kind == "swap":
+        return substitute_view(views, iv.view, substitute)
     out = dict(views)
     assert iv.strength is not None
     out[iv.view] = gaussian_blur(views[iv.view], iv.strength)

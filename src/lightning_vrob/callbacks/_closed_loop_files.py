@@ -16,6 +16,7 @@ One folder per evaluation, ``<dirpath>/epoch=E-step=S`` (``-vN`` when a *finishe
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import os
 from collections.abc import Callable, Mapping, Sequence
@@ -28,6 +29,15 @@ from lightning_vrob._jsonio import read_jsonl, to_json_value
 from lightning_vrob.metrics import EpisodeRecord, EvalSummary
 
 PARTIAL_GLOB = "episodes.partial.rank*.jsonl"
+
+
+def accepted_kwargs(fn: Callable[..., Any]) -> tuple[set[str], bool]:
+    """The parameter names of ``fn`` and whether it takes ``**kwargs`` (unknown signature: anything)."""
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return set(), True
+    return set(params), any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
 
 
 def partial_log_path(eval_dir: Path, rank: int) -> Path:

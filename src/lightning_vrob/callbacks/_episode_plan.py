@@ -129,3 +129,30 @@ def official_variant_plan(
         per_axis=None if variants == "all" else int(variants), seed=seed,
     )  # fmt: skip
     return plan.specs(seed), {"per_axis": None if variants == "all" else int(variants), "seed": seed, **plan.summary()}
+
+
+def substitution_bank_for(plan: Sequence[Any], bank: Any, datamodule: Any, seed: int = 0) -> Any:
+    """The bank the plan's ``swap_<view>`` episodes take their frames from: ``bank`` when given, else one built from
+    the datamodule's training set (two demos per task, drawn with ``seed``); None when the plan has none.
+
+    Raises:
+        ValueError: the plan has ``swap_<view>`` episodes, no ``bank`` and no training dataset to build one from, or
+            the bank has no substitute for one of them.
+    """
+    swaps = [s for s in plan if parse_condition(s.condition).kind == "swap"]
+    if not swaps:
+        return None
+    if bank is None:
+        dataset = getattr(datamodule, "train_dataset", None) if datamodule is not None else None
+        if dataset is None or not callable(getattr(dataset, "episode_frames", None)):
+            raise ValueError(
+                f"substitution_bank: condition {swaps[0].condition!r} needs frames of other tasks' demos: give "
+                "substitution_bank=SubstitutionBank(...) or train with a datamodule whose train_dataset is a "
+                "MultiViewChunkDataset (e.g. MultiViewDataModule), from which it is built"
+            )
+        from lightning_vrob.sim.rollout.substitution import SubstitutionBank
+
+        bank = SubstitutionBank.from_dataset(dataset, 2, seed=seed)
+    for s in swaps:
+        bank.choose(s)  # raises naming the task without a substitute
+    return bank

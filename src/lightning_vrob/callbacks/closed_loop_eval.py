@@ -15,7 +15,6 @@ observation only.
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -28,8 +27,14 @@ from typing_extensions import override
 
 from lightning_vrob._checks import is_int, is_real
 from lightning_vrob.callbacks import _closed_loop_files as files
+from lightning_vrob.callbacks._closed_loop_files import accepted_kwargs
 from lightning_vrob.callbacks._common import NamedCallback, warn_if_metrics_collide
-from lightning_vrob.callbacks._episode_plan import DEFAULT_CONDITIONS, build_episode_plan, official_variant_plan
+from lightning_vrob.callbacks._episode_plan import (
+    DEFAULT_CONDITIONS,
+    build_episode_plan,
+    official_variant_plan,
+    substitution_bank_for,
+)
 from lightning_vrob.conditions import LIBERO_SUITES, SHIFT_AXES
 from lightning_vrob.metrics import (
     DEFAULT_SUFFICIENT_RATIO,
@@ -41,15 +46,6 @@ from lightning_vrob.metrics import (
 )
 
 Runner = Callable[..., Sequence[Any]]
-
-
-def _accepts(fn: Callable[..., Any]) -> tuple[set[str], bool]:
-    try:
-        params = inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return set(), True
-    var_kw = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-    return set(params), var_kw
 
 
 def _episode_key(obj: Any) -> tuple[Any, ...]:
@@ -109,15 +105,16 @@ class ClosedLoopEvalCallback(NamedCallback):
             init states the policy did not train on (see ``train_overlap``).
         conditions: condition names (see the module docstring).
         specs: an explicit plan (``EpisodeSpec`` objects, or mappings of their fields) instead of the product above.
-        official_variants: also evaluate LIBERO-Plus's official variants of ``suites`` x ``task_ids`` (the trained
-            tasks), one episode each (the benchmark's protocol): ``"all"`` (the full runnable set, e.g. as final
-            conditions) or ``N``, a stratified seeded subsample of at most N per axis and suite, the same at every
-            evaluation. Their conditions are ``liberoplus_<axis>``; with them ``conditions`` may be empty. What ran
-            and what was skipped (light and background need LIBERO-Plus's ``assets.zip``; layout variants with objects
-            LIBERO lacks) is in :attr:`official_plan` and each evaluation folder's ``plan.json``. Needs the
-            ``liberoplus`` extra. A variant starts from its base task's init state 0 (layout ones from their own
-            files), often a training start: ``train_overlap`` decides.
+        official_variants: also LIBERO-Plus's official variants of ``suites`` x ``task_ids`` (the trained tasks), one
+            episode each (the benchmark's protocol): ``"all"`` (every runnable one) or ``N`` (a seeded subsample of at
+            most N per axis and suite, the same at every evaluation); conditions ``liberoplus_<axis>`` (``conditions``
+            may then be empty); ran and skipped ones in :attr:`official_plan` and each folder's ``plan.json``. A
+            variant starts from init state 0 of its task (layout ones from their own files): see ``train_overlap``.
         official_axes: the axes of ``official_variants`` (default all seven).
+        substitution_bank: where ``swap_<view>`` episodes take another task's demo frame from
+            (:class:`~lightning_vrob.sim.rollout.SubstitutionBank`); None: built at ``setup`` from the datamodule's
+            training set, two demos per task drawn with ``seed`` (the same at every evaluation). Its
+            :meth:`~lightning_vrob.sim.rollout.SubstitutionBank.describe` goes to each folder's ``substitution.json``.
         every_n_epochs: evaluate at validations of epochs with ``(epoch + 1) % every_n_epochs == 0`` (once per
             epoch). Give ``None`` to use ``every_n_steps`` alone.
         every_n_steps: evaluate at the first validation after each multiple of ``every_n_steps`` optimiser
@@ -199,6 +196,7 @@ class ClosedLoopEvalCallback(NamedCallback):
         specs: Sequence[Any] | None = None,
         official_variants: int | str | None = None,
         official_axes: Sequence[str] = SHIFT_AXES,
+        substitution_bank: Any = None,
         every_n_epochs: int | None = 1,
         every_n_steps: int | None = None,
         runner: Runner | None = None,
@@ -300,6 +298,7 @@ class ClosedLoopEvalCallback(NamedCallback):
         self._suites = list(dict.fromkeys(s.suite for s in self._plan))
         self._every_n_epochs = every_n_epochs
         self._every_n_steps = every_n_steps
+        self._bank, self._seed = substitution_bank, seed
         self._runner = runner
         self._runner_kwargs = dict(runner_kwargs or {})
         self._num_workers = num_workers
@@ -352,12 +351,7 @@ class ClosedLoopEvalCallback(NamedCallback):
                 "ClosedLoopEvalCallback needs the policy protocol"
             )
         if self._mesh_detail is not None:
-            names, var_kw = _accepts(self._resolve_runner())
-            if not var_kw and "mesh_detail" not in names:
-                raise ValueError(
-                    f"mesh_detail: {self._detail_tag!r} needs a runner that accepts mesh_detail=...; "
-                    f"{getattr(self._runner, '__name__', type(self._runner).__name__)} does not"
-                )
+            self._require_runner_kwarg("mesh_detail", repr(self._detail_tag))
         if self._runner is None:  # fail now, not as a crashed evaluation after the first training epoch
             from lightning_vrob.sim.rollout import check_sim_stack
 
@@ -376,6 +370,15 @@ class ClosedLoopEvalCallback(NamedCallback):
 
             check_render_detail(details, self._detail_tag, self._render_detail_check, flag="render_detail_check")
         self._check_instructions(datamodule)
+        self._bank = substitution_bank_for(self._plan, self._bank, datamodule, self._seed)
+        if self._bank is not None:
+            self._require_runner_kwarg("substitution_bank", "a swap_<view> condition")
+
+    def _require_runner_kwarg(self, kwarg: str, what: str) -> None:
+        names, var_kw = accepted_kwargs(self._resolve_runner())
+        if not var_kw and kwarg not in names:
+            runner = getattr(self._runner, "__name__", type(self._runner).__name__)
+            raise ValueError(f"{kwarg}: {what} needs a runner that accepts {kwarg}=...; {runner} does not")
 
     def _check_instructions(self, datamodule: Any) -> None:
         """Resolve the instruction convention and check the plan's instructions against the training data's."""
@@ -391,12 +394,8 @@ class ClosedLoopEvalCallback(NamedCallback):
         )  # fmt: skip
         self._resolved_source = options.check_instructions(self._plan, what="ClosedLoopEvalCallback",
                                                            flag="instruction_check")  # fmt: skip
-        names, var_kw = _accepts(self._resolve_runner())
-        if self._resolved_source != "bddl" and not var_kw and "instruction_source" not in names:
-            raise ValueError(
-                f"instruction_source: {self._resolved_source!r} needs a runner that accepts instruction_source=...; "
-                f"{getattr(self._runner, '__name__', type(self._runner).__name__)} does not"
-            )
+        if self._resolved_source != "bddl":
+            self._require_runner_kwarg("instruction_source", repr(self._resolved_source))
 
     def _due(self, trainer: L.Trainer) -> bool:
         if trainer.sanity_checking:
@@ -468,7 +467,7 @@ class ClosedLoopEvalCallback(NamedCallback):
     ) -> dict[int, EpisodeRecord]:
         """Run the plan indices ``todo``; each record is appended to this rank's progress log as it finishes."""
         runner = self._resolve_runner()
-        names, var_kw = _accepts(runner)
+        names, var_kw = accepted_kwargs(runner)
         rank_zero = trainer.is_global_zero
         specs = [self._plan[i] for i in todo]
         index_of = {self._keys[i]: i for i in todo}
@@ -511,6 +510,8 @@ class ClosedLoopEvalCallback(NamedCallback):
             kwargs["mesh_detail"] = self._mesh_detail
         if self._resolved_source != "bddl":  # nor does the BDDL instruction, every runner's default
             kwargs["instruction_source"] = self._resolved_source
+        if self._bank is not None:
+            kwargs["substitution_bank"] = self._bank
         kwargs.update(self._runner_kwargs)
         kwargs = {k: v for k, v in kwargs.items() if var_kw or k in names}
         results: list[Any]
@@ -644,6 +645,8 @@ class ClosedLoopEvalCallback(NamedCallback):
         files.write_records(eval_dir, records)
         if self.official_plan is not None:
             files.write_json(eval_dir / "plan.json", self.official_plan)
+        if self._bank is not None:
+            files.write_json(eval_dir / "substitution.json", self._bank.describe())
         files.write_summary(eval_dir, summary)  # last: marks the evaluation finished
         images: dict[str, Path] = {}
         if self._plots:

@@ -340,6 +340,22 @@ class MultiViewChunkDataset(Dataset):
     def cached(self) -> bool:
         return all(self._cache[g] is not None for g in self._sel.tolist())
 
+    def episode_frames(self, g: int) -> dict[str, np.ndarray]:
+        """Every frame of global episode ``g`` as stored, upright (flipped like the training views, not resized):
+        ``{view: (L, H, W, 3) uint8}``. E.g. the substitution intervention's bank
+        (:class:`~lightning_vrob.sim.rollout.SubstitutionBank`), which must show what the simulator renders.
+
+        Raises:
+            IndexError: ``g`` is no episode of the dataset's sources.
+        """
+        if not 0 <= int(g) < len(self._ep_src):
+            raise IndexError(f"g: expected a global episode id in [0, {len(self._ep_src)}), got {g!r}")
+        si, e = self._ep_src[int(g)]
+        raw = self.sources[si].read_episode(e)
+        if self._flip[si]:
+            raw = {v: x[:, ::-1, ::-1] for v, x in raw.items()}
+        return {v: np.ascontiguousarray(raw[v]) for v in VIEW_NAMES}
+
     def _views(self, g: int, t: int) -> dict[str, Tensor]:
         entry = self._cache[g]
         if entry is not None:

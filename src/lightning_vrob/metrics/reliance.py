@@ -6,7 +6,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from lightning_vrob.conditions import DEFAULT_BLUR_STRENGTHS, format_strength, intervention_names
+from lightning_vrob.conditions import DEFAULT_BLUR_STRENGTHS, REMOVAL_KINDS, format_strength, intervention_names
 from lightning_vrob.conditions import parse_condition as _parse_condition
 
 REGIMES: tuple[str, str, str, str] = ("both_needed", "wrist_dominant", "third_dominant", "either_sufficient")
@@ -49,7 +49,8 @@ def _is_strength(s: Any) -> bool:
 def parse_condition(condition: str) -> tuple[str, str | None, float | None]:
     """``(kind, view, strength)`` of a condition name: :func:`lightning_vrob.conditions.parse_condition` as a tuple.
 
-    ``kind`` is ``"clean"``, ``"shift"`` (one of :data:`SHIFT_AXES`), ``"blackout"``, ``"gray"`` or ``"blur"``.
+    ``kind`` is ``"clean"``, ``"shift"`` (one of :data:`SHIFT_AXES`), ``"official"``, ``"blackout"``, ``"gray"``,
+    ``"swap"`` or ``"blur"``.
 
     Raises:
         ValueError: the name is none of the public condition names.
@@ -198,16 +199,18 @@ def reliance_map(
 ) -> list[tuple[str, float, float]]:
     """Points of the reliance map: ``(label, S(third-side corruption), S(wrist-side corruption))``.
 
-    One point for black-out and one per blur strength, for the pairs present in ``rates`` (a mapping
-    ``condition -> success rate``). ``blur_strengths`` None: every strength found in ``rates``, ascending.
+    One point per removal kind (black-out, gray-out, substitution) and one per blur strength, for the pairs present in
+    ``rates`` (a mapping ``condition -> success rate``). ``blur_strengths`` None: every strength found in ``rates``,
+    ascending.
 
     Example:
         >>> reliance_map({"blackout_third": 0.9, "blackout_wrist": 0.1, "blur_third_6": 0.8, "blur_wrist_6": 0.3})
         [('blackout', 0.9, 0.1), ('blur 6', 0.8, 0.3)]
     """
     points: list[tuple[str, float, float]] = []
-    if "blackout_third" in rates and "blackout_wrist" in rates:
-        points.append(("blackout", float(rates["blackout_third"]), float(rates["blackout_wrist"])))
+    for kind in REMOVAL_KINDS:
+        if f"{kind}_third" in rates and f"{kind}_wrist" in rates:
+            points.append((kind, float(rates[f"{kind}_third"]), float(rates[f"{kind}_wrist"])))
     if blur_strengths is None:
         found = set()
         for cond in rates:

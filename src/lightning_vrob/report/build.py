@@ -201,7 +201,7 @@ def build_tables(
         out.clustered = clustered_table(runs, baseline, step)
         if not inter.empty:
             out.intervention_deltas = delta_table(inter, baseline)
-            rate_cols = [c for c in inter.columns if c not in ("collapse_index", "regime")]
+            rate_cols = [c for c in inter.columns if c != "collapse_index" and not c.startswith("regime")]
             out.intervention_pvalues = mcnemar_table(runs, baseline, step, rate_cols)
     return out
 

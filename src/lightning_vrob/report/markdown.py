@@ -51,9 +51,10 @@ _HEADS = {
     ),
     "interventions": (
         "View interventions: success rates (%) pooled over suites, [95 % Wilson interval] and n episodes; "
-        "gray = the view replaced by its mean colour; collapse_index = (S(blackout_third) - S(blackout_wrist)) / "
+        "gray = the view replaced by its mean colour; swap = by the same camera's frame of another task's demo; "
+        "collapse_index = (S(blackout_third) - S(blackout_wrist)) / "
         "S(clean), [95 % paired-bootstrap interval] over the n episodes evaluated under all three; regime from the "
-        "black-outs (metrics.regime)."
+        "black-outs (metrics.regime), regime_gray / regime_swap the same under gray-out / substitution."
     ),
     "placement": (
         "Attack placement: success rates (%) at every evaluated checkpoint, runs grouped by the views their "

@@ -167,32 +167,33 @@ def intervention_rates(run: RunData, step: int | None = None) -> dict[str, float
 
 
 def intervention_columns(conditions: Sequence[str]) -> list[str]:
-    """Table-3 columns for the conditions seen: clean, both black-outs, both gray-outs (when any), then
-    ``blur_third_<s>``/``blur_wrist_<s>`` per strength seen (ascending).
+    """Table-3 columns for the conditions seen: clean, both black-outs, both gray-outs and both substitutions (when
+    any), then ``blur_third_<s>``/``blur_wrist_<s>`` per strength seen (ascending).
 
     Example:
         >>> intervention_columns(["blur_wrist_8", "gray_third", "clean", "blur_third_6"])
         ['clean', 'blackout_third', 'blackout_wrist', 'gray_third', 'gray_wrist', 'blur_third_6', 'blur_wrist_6', 'blur_third_8', 'blur_wrist_8']
     """
     strengths: dict[float, str] = {}
-    gray = False
+    kinds: set[str] = set()
     for c in conditions:
         try:
             cond = parse_condition(c)
         except ValueError:
             continue
-        gray = gray or cond.kind == "gray"
+        kinds.add(cond.kind)
         if cond.kind == "blur" and cond.strength is not None:
             strengths[cond.strength] = c.rsplit("_", 1)[1]
     cols = ["clean", *(f"blackout_{v}" for v in VIEW_NAMES)]
-    cols += [f"gray_{v}" for v in VIEW_NAMES] if gray else []
+    for kind in ("gray", "swap"):
+        cols += [f"{kind}_{v}" for v in VIEW_NAMES] if kind in kinds else []
     for s in sorted(strengths):
         cols += [f"blur_{v}_{strengths[s]}" for v in VIEW_NAMES]
     return cols
 
 
-def _regime_of(rates: Mapping[str, float], sufficient_ratio: float) -> str:
-    c, t, w = (rates.get(k, math.nan) for k in ("clean", "blackout_third", "blackout_wrist"))
+def _regime_of(rates: Mapping[str, float], sufficient_ratio: float, kind: str = "blackout") -> str:
+    c, t, w = (rates.get(k, math.nan) for k in ("clean", f"{kind}_third", f"{kind}_wrist"))
     if not all(math.isfinite(v) for v in (c, t, w)):
         return ""
     return regime(c / 100, t / 100, w / 100, sufficient_ratio=sufficient_ratio)
@@ -210,6 +211,9 @@ def _view_row(
     out: dict[str, Any] = {c: _put(attrs, row, c, pooled_cell(df, [c])) for c in cols}
     out["collapse_index"] = _put(attrs, row, "collapse_index", collapse_cell(df, resamples=resamples, seed=seed))
     out["regime"] = _regime_of(out, sufficient_ratio)
+    for kind in ("gray", "swap"):  # the regime read under the other removals, when the run has them
+        if f"{kind}_third" in cols:
+            out[f"regime_{kind}"] = _regime_of(out, sufficient_ratio, kind)
     return out
 
 
@@ -226,7 +230,8 @@ def intervention_table(
     Columns: :func:`intervention_columns` of the conditions seen in any run, ``collapse_index`` (of the pooled
     rates; its interval in ``attrs`` is the paired bootstrap over the episodes evaluated under clean and both
     black-outs, :func:`lightning_vrob.metrics.collapse_index_interval`) and ``regime``
-    (:func:`lightning_vrob.metrics.regime`; empty where clean or a black-out is missing). Empty DataFrame when no
+    (:func:`lightning_vrob.metrics.regime`; empty where clean or a black-out is missing), and ``regime_gray`` /
+    ``regime_swap``, the regime read under gray-out / substitution, when a run has them. Empty DataFrame when no
     run has a view-intervention rollout.
 
     Args:
@@ -249,7 +254,8 @@ def intervention_table(
     for name, (df, used) in per_run.items():
         attrs["step"][name] = used
         rows[name] = _view_row(attrs, name, df, cols, sufficient_ratio, resamples, seed)
-    out = pd.DataFrame.from_dict(rows, orient="index", columns=[*cols, "collapse_index", "regime"])
+    extra = [f"regime_{k}" for k in ("gray", "swap") if f"{k}_third" in cols]
+    out = pd.DataFrame.from_dict(rows, orient="index", columns=[*cols, "collapse_index", "regime", *extra])
     out.index.name = "run"
     out.attrs = attrs
     return out

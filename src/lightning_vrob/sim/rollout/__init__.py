@@ -6,8 +6,9 @@
 
 - the policy is called in the main process, batched over every worker that waits for actions, with the batch
   contract's observation (``views`` float (B,3,H,W) in [0,1] keys ``third``/``wrist``, ``instruction``,
-  ``proprio`` (B,8)); view interventions (``blackout_*``, ``gray_*``, ``blur_*``) are applied to the policy's
-  views here;
+  ``proprio`` (B,8)); view interventions (``blackout_*``, ``gray_*``, ``swap_*``, ``blur_*``) are applied to the
+  policy's views here (``swap_*`` takes another task's demo frame from ``substitution_bank``, a
+  :class:`SubstitutionBank`);
 - a worker executes ``action_horizon`` (8) actions of the returned chunk open-loop and renders only at the end of
   the chunk, where the policy looks next (plus every step of the episodes chosen for video);
 - workers are paced independently: a worker building an env for a new task (3-6 s) does not hold the others;
@@ -75,6 +76,7 @@ from lightning_vrob.sim.rollout.runner import (
     success_rate,
     summarize,
 )
+from lightning_vrob.sim.rollout.substitution import BankEpisode, SubstitutionBank
 
 SIM_MODULES: tuple[str, ...] = ("gymnasium", "mujoco", "robosuite", "libero")
 """Top-level modules of the ``sim`` extra the default runner needs."""
@@ -99,6 +101,7 @@ __all__ = [
     "DEFAULT_ACTION_HORIZON",
     "RESET_MODES",
     "SIM_MODULES",
+    "BankEpisode",
     "ChunkedEpisodeEnv",
     "EpisodeKey",
     "EpisodeResult",
@@ -108,6 +111,7 @@ __all__ = [
     "RolloutOptions",
     "RolloutScheduler",
     "RolloutStats",
+    "SubstitutionBank",
     "check_sim_stack",
     "check_render_detail",
     "check_train_overlap",

@@ -65,6 +65,8 @@ class RolloutOptions:
             with the env workers for the cores (on 2 cores with 2 workers torch's default of 2 threads made the
             same episodes ~1.14x slower: ``benchmarks/eval_overhead.py``). None (default): the cores the workers
             leave free, ``max(1, os.cpu_count() - num_workers)``; 0: leave torch's setting as it is.
+        substitution_bank: the :class:`~lightning_vrob.sim.rollout.SubstitutionBank` the ``swap_<view>``
+            conditions take their frames from (required when a spec has one).
 
     Raises:
         ValueError: a field out of range (the message names it and its value).
@@ -94,6 +96,7 @@ class RolloutOptions:
     instruction_source: str = "auto"
     train_instructions: Collection[str] | None = None
     on_instruction_mismatch: str = "raise"
+    substitution_bank: Any = None
 
     def __post_init__(self) -> None:
         _int_at_least("num_workers", self.num_workers, 1)
@@ -128,6 +131,10 @@ class RolloutOptions:
         ):
             raise ValueError("train_instructions: expected None or a collection of instruction strings")
         reset_env_kwargs(self.reset)  # raises on a bad value
+        if self.substitution_bank is not None and not callable(getattr(self.substitution_bank, "frame", None)):
+            raise ValueError(
+                f"substitution_bank: expected a SubstitutionBank, got {type(self.substitution_bank).__name__}"
+            )
         if self.mesh_detail is not None:
             from lightning_vrob.sim._lod import parse_mesh_detail
 
@@ -185,3 +192,20 @@ class RolloutOptions:
                 flag=flag,
             )
         return source
+
+    def check_substitutions(self, specs: Iterable[Any]) -> None:
+        """Every ``swap_<view>`` episode has a substitute: a bank is given and holds another task's demo.
+
+        Raises:
+            ValueError: a ``swap_<view>`` spec without ``substitution_bank``, or one the bank has no substitute for.
+        """
+        from lightning_vrob.conditions import parse_condition
+
+        swaps = [s for s in specs if parse_condition(s.condition).kind == "swap"]
+        if swaps and self.substitution_bank is None:
+            raise ValueError(
+                f"substitution_bank: condition {swaps[0].condition!r} replaces a view by another task's demo frame; "
+                "give a SubstitutionBank (e.g. SubstitutionBank.from_dataset(<training dataset>))"
+            )
+        for s in swaps:
+            self.substitution_bank.choose(s)  # raises naming the task without a substitute

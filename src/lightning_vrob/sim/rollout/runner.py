@@ -113,6 +113,7 @@ class RolloutScheduler:
         opt = self.options
         self._specs = _unique_specs(specs)
         check_train_overlap(self._specs, opt.train_init_states, opt.on_train_overlap)
+        opt.check_substitutions(self._specs)
         self._env_kwargs = {**opt.env_kwargs, "instruction_source": opt.check_instructions(self._specs)}
         self._stats = stats if stats is not None else RolloutStats()
         self._on_result = on_result
@@ -277,7 +278,12 @@ class RolloutScheduler:
     def _policy_step(self, waiting: list[Worker]) -> None:
         st, opt = self._stats, self.options
         views, proprio = _to_views(self._pool.obs, [w.index for w in waiting], self._device)
-        views = _apply_interventions(views, [w.spec.condition for w in waiting])
+        try:
+            views = _apply_interventions(views, waiting, opt.substitution_bank)
+        except ValueError as err:  # a substitute the bank cannot give (e.g. only the episode's own instruction)
+            for w in waiting:
+                self._fail(w, f"view intervention failed: {err}", restart=False)
+            return
         t0 = time.perf_counter()
         try:
             if self._set_ctx is not None:
@@ -430,19 +436,29 @@ def _to_views(obs: Mapping[str, np.ndarray], rows: Sequence[int], device: Any) -
     return views, proprio
 
 
-def _apply_interventions(views: dict[str, Any], conditions: Sequence[str]) -> dict[str, Any]:
+def _apply_interventions(views: dict[str, Any], rows: Sequence[Worker], bank: Any = None) -> dict[str, Any]:
+    """The rows' view interventions on the policy's batch (``swap_<view>`` rows take their frame from ``bank``)."""
+    conditions = [w.spec.condition for w in rows]
     if not any(is_view_intervention(c) for c in conditions):
         return views
     import torch
 
+    from lightning_vrob.conditions import parse_condition
     from lightning_vrob.views import apply_intervention
 
     out = {k: v.clone() for k, v in views.items()}
     for cond in sorted(set(conditions)):
         if not is_view_intervention(cond):
             continue
-        sel = torch.tensor([i for i, c in enumerate(conditions) if c == cond], device=views["third"].device)
-        sub = apply_intervention({k: v[sel] for k, v in views.items()}, cond)
+        idx = [i for i, c in enumerate(conditions) if c == cond]
+        sel = torch.tensor(idx, device=views["third"].device)
+        substitute = None
+        c = parse_condition(cond)
+        if c.kind == "swap":
+            assert c.view is not None
+            frames = np.stack([bank.frame(rows[i].spec, c.view, rows[i].steps, rows[i].instruction) for i in idx])
+            substitute = torch.from_numpy(frames).to(views[c.view].device).permute(0, 3, 1, 2).float().div_(255.0)
+        sub = apply_intervention({k: v[sel] for k, v in views.items()}, cond, substitute)
         for k in out:
             out[k][sel] = sub[k]
     return out
@@ -516,6 +532,7 @@ def run_episodes(
     instruction_source: str = "auto",
     train_instructions: Collection[str] | None = None,
     on_instruction_mismatch: str = "raise",
+    substitution_bank: Any = None,
 ) -> list[EpisodeResult]:
     """Run episodes in subprocess workers with batched policy calls (see :mod:`lightning_vrob.sim.rollout`).
 
@@ -545,7 +562,7 @@ def run_episodes(
         retry_crashes=retry_crashes, show_progress=show_progress, context=context, worker_init=worker_init,
         train_init_states=train_init_states, on_train_overlap=on_train_overlap, policy_threads=policy_threads,
         instruction_source=instruction_source, train_instructions=train_instructions,
-        on_instruction_mismatch=on_instruction_mismatch,
+        on_instruction_mismatch=on_instruction_mismatch, substitution_bank=substitution_bank,
     )  # fmt: skip
     return RolloutScheduler(policy, options).run(specs, on_result=on_result, stats=stats)
 
