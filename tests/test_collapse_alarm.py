@@ -1,7 +1,10 @@
-"""Tests of CollapseAlarm: fires on a policy that ignores one view by construction, stays quiet on one using both."""
+"""Tests of CollapseAlarm: fires on a policy that ignores one view by construction, stays quiet on one using both;
+replay_alarm reproduces the callback's decisions from a logged sequence."""
 
 from __future__ import annotations
 
+import csv
+import math
 import sys
 import warnings
 from pathlib import Path
@@ -13,7 +16,11 @@ from torch.utils.data import DataLoader
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _toy import PooledLinearPolicy, PooledViewData  # noqa: E402
-from lightning_vrob.callbacks.collapse_alarm import CollapseAlarm, raise_swap_probability  # noqa: E402
+from lightning_vrob.callbacks.collapse_alarm import (  # noqa: E402
+    CollapseAlarm,
+    raise_swap_probability,
+    replay_alarm,
+)
 from lightning_vrob.callbacks.fast_at import FastATCallback  # noqa: E402
 from lightning_vrob.callbacks.view_reliance import ViewRelianceProbe  # noqa: E402
 from lightning_vrob.callbacks.view_swap import ViewSwapCallback, at_plus_swap  # noqa: E402
@@ -210,3 +217,181 @@ def test_alarm_state_key_and_names(tmp_path):
     logged = [[float(r.split(",")[c]) for r in rows[1:] if r.split(",")[c]] for c in cols]
     assert logged == [[1.0, 1.0], [1.0, 2.0]]  # quick fires at 1 (and restarts) each time; patient counts on
     assert len(quick.fired) == 2 and patient.fired == []
+
+
+# ------------------------------------------------------------------------------------------------ replay
+NAN = float("nan")
+# (a, b) per validation: healthy, a wrist streak that a nan keeps (decided on 'a' alone), nothing finite (skipped:
+# neither counted nor reset), a mixed validation, a third streak long enough to fire twice at patience 2, a switch
+SCRIPT = [
+    (0.5, 0.5),
+    (0.1, 0.5),
+    (0.1, 0.1),
+    (0.1, NAN),
+    (NAN, NAN),
+    (0.15, 0.05),
+    (0.9, 0.1),
+    (0.9, 0.95),
+    (0.9, 0.5),
+    (0.85, 0.9),
+    (0.95, 0.99),
+    (0.1, 0.15),
+]
+SETTINGS = [
+    dict(patience=1, require="any"),
+    dict(patience=2, require="any"),
+    dict(patience=3, require="any"),
+    dict(patience=2, require="all"),
+    dict(patience=1, require="all", low=0.12, high=0.92),
+]
+
+
+class _ScriptedShares(PooledLinearPolicy):
+    """Logs the shares of :data:`SCRIPT` at each validation, through Lightning's own logging."""
+
+    def validation_step(self, batch, batch_idx):
+        a, b = SCRIPT[self.trainer.current_epoch]
+        self.log("a", a, batch_size=1)
+        self.log("b", b, batch_size=1)
+
+
+def test_replay_equals_live_callback_on_a_logged_sequence(tmp_path):
+    from lightning.pytorch.loggers import CSVLogger
+
+    alarms = [CollapseAlarm(monitors=("a", "b"), name=f"s{i}", **kw) for i, kw in enumerate(SETTINGS)]
+    data = PooledViewData()
+    trainer = L.Trainer(
+        callbacks=alarms,
+        max_epochs=len(SCRIPT),
+        limit_train_batches=1,
+        limit_val_batches=1,
+        logger=CSVLogger(tmp_path, name="run", version=0),
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        trainer.fit(_ScriptedShares(), DataLoader(data, batch_size=8), DataLoader(data, batch_size=16))
+    # the CSV as the study's records hold it: the shares' rows sit at global_step - 1 (Lightning's logging step)
+    with open(tmp_path / "run" / "version_0" / "metrics.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["a"]]
+    logged = [{k: float(r[k]) for k in ("a", "b")} for r in rows]
+    steps = [int(r["step"]) + 1 for r in rows]
+    assert steps == list(range(1, len(SCRIPT) + 1))
+    columns = {"a": [a for a, _ in SCRIPT], "b": [b for _, b in SCRIPT]}
+    fired_any = []
+    for alarm, kw in zip(alarms, SETTINGS, strict=True):
+        from_csv = replay_alarm(logged, steps, **kw)
+        from_columns = replay_alarm(columns, range(1, len(SCRIPT) + 1), monitors=("a", "b"), **kw)
+        for replay in (from_csv, from_columns):
+            assert replay.history == alarm.history
+            assert [(f["step"], f["direction"]) for f in replay.fired] == [
+                (f["step"], f["direction"]) for f in alarm.fired
+            ]
+            for got, want in zip(replay.fired, alarm.fired, strict=True):
+                assert got["values"] == pytest.approx(want["values"])  # float32 in the trainer, float64 here
+            assert replay.skipped == [5]  # the all-nan validation
+        assert from_csv.counts == {h["step"]: h["count"] for h in alarm.history}
+        fired_any.append(from_csv.fired_steps)
+    # the script exercises firing, restarting after a firing, and quiet settings
+    assert fired_any[0] == [2, 3, 4, 6, 8, 9, 10, 11, 12]
+    assert fired_any[1] == [3, 6, 9, 11]  # the nan at 4 counts on 'a' alone, the skipped 5 keeps the streak
+    assert fired_any[2] == [4, 10]
+    assert fired_any[3] == [4, 11]  # require="all": (0.1, 0.5) and (0.9, 0.5) are healthy
+    assert fired_any[4] == [3, 4, 11]
+
+
+class _DropsThirdView(PooledLinearPolicy):
+    """Uses both views for the first two epochs, then ignores the third view (a collapse by construction)."""
+
+    def on_train_epoch_start(self) -> None:
+        if self.current_epoch == 2:
+            self.use["third"] = 0.0
+
+
+def test_replay_equals_live_callback_with_the_probe(tmp_path):
+    """The probe's own values, healthy then collapsed, replayed under several settings."""
+    settings = {
+        "default": dict(patience=2),
+        "quick": dict(patience=1),
+        "all": dict(patience=3, require="all"),
+        "narrow": dict(low=0.499, high=0.5, patience=1),
+    }
+    alarms = [CollapseAlarm(name=n, **kw) for n, kw in settings.items()]
+    _, probe, _ = _fit(_DropsThirdView(), alarms[0], tmp_path, epochs=6, extra=alarms[1:])
+    steps = [int(h["step"]) for h in probe.history]
+    assert steps == [2, 4, 6, 8, 10, 12]
+    for alarm, kw in zip(alarms, settings.values(), strict=True):
+        replay = replay_alarm(probe.history, steps, monitors=alarm._monitors, **kw)
+        assert replay.history == alarm.history
+        assert replay.fired_steps == [f["step"] for f in alarm.fired]
+    assert [[f["step"] for f in a.fired] for a in alarms] == [[8, 12], [6, 8, 10, 12], [10], [2, 4, 6, 8, 10, 12]]
+
+
+def test_replay_missing_values_and_forms():
+    # None and missing keys are missing; a validation with nothing finite is skipped
+    rows = [{"a": 0.1}, {"a": None, "b": 0.1}, {}, {"a": 0.1, "b": math.inf}]
+    r = replay_alarm(rows, [1, 2, 3, 4], patience=3)
+    assert r.fired_steps == [4] and r.skipped == [3] and r.counts == {1: 1, 2: 2, 4: 3}
+    assert r.fired[0]["values"] == {"a": 0.1}
+    # only the named monitors decide
+    assert replay_alarm(rows, [1, 2, 3, 4], monitors=("b",), patience=1).fired_steps == [2]
+    # numpy inputs
+    np = pytest.importorskip("numpy")
+    assert replay_alarm({"a": np.array([0.1, 0.9])}, np.array([10, 20]), patience=1).fired_steps == [10, 20]
+
+
+def test_replay_validation_errors():
+    ok = {"a": [0.1, 0.2]}
+    with pytest.raises(ValueError, match=r"low: expected a number in \[0, 1\], got -0.1"):
+        replay_alarm(ok, [1, 2], low=-0.1)
+    with pytest.raises(ValueError, match=r"low, high: expected low < high, got low=0.6, high=0.4"):
+        replay_alarm(ok, [1, 2], low=0.6, high=0.4)
+    with pytest.raises(ValueError, match=r"patience: expected an int >= 1, got 0"):
+        replay_alarm(ok, [1, 2], patience=0)
+    with pytest.raises(ValueError, match=r"require: expected 'any' or 'all', got 'most'"):
+        replay_alarm(ok, [1, 2], require="most")
+    with pytest.raises(ValueError, match=r"values: expected sequences of one length, got lengths \{'a': 2, 'b': 1\}"):
+        replay_alarm({"a": [0.1, 0.2], "b": [0.1]}, [1, 2])
+    with pytest.raises(ValueError, match=r"values: expected a non-empty mapping of metric names to sequences"):
+        replay_alarm({"a": 0.1}, [1])
+    with pytest.raises(ValueError, match=r"values: expected a mapping .* or a sequence of per-validation mappings"):
+        replay_alarm([0.1, 0.2], [1, 2])
+    with pytest.raises(ValueError, match=r"steps: expected one step per validation \(2\), got 1 steps"):
+        replay_alarm(ok, [1])
+    with pytest.raises(ValueError, match=r"steps: expected integers \(the trainer's global_step\), got 1.5"):
+        replay_alarm(ok, [1, 1.5])
+    with pytest.raises(ValueError, match=r"monitors: expected a non-empty sequence of metric names, got 'a'"):
+        replay_alarm(ok, [1, 2], monitors="a")
+    with pytest.raises(ValueError, match=r"values: expected numbers or None, got \{'a': 'x'\} at step 2"):
+        replay_alarm([{"a": 0.5}, {"a": "x"}], [1, 2])
+
+
+def test_docstring_examples_run():
+    import doctest
+
+    import lightning_vrob.callbacks.collapse_alarm as module
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = doctest.testmod(module, optionflags=doctest.ELLIPSIS)
+    assert result.attempted > 0 and result.failed == 0
+
+
+def test_a_probe_that_did_not_run_is_not_counted_again(tmp_path):
+    """ViewRelianceProbe every second epoch: the alarm counts its measurements, not the stale values between them."""
+    data = PooledViewData()
+    probe = ViewRelianceProbe(data, draws=1, per_draw=16, batch_size=16, every_n_epochs=2)
+    alarm = CollapseAlarm(patience=2)
+    trainer = L.Trainer(callbacks=[probe, alarm], max_epochs=8, limit_train_batches=2, limit_val_batches=1,
+                        logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, num_sanity_val_steps=0, default_root_dir=tmp_path)  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        trainer.fit(PooledLinearPolicy(("wrist",)), DataLoader(data, batch_size=8), DataLoader(data, batch_size=16))
+    probed = [int(h["step"]) for h in probe.history]
+    assert probed == [4, 8, 12, 16]  # epochs 2, 4, 6, 8
+    assert [h["step"] for h in alarm.history] == probed  # the validations without a probe are skipped
+    assert [f["step"] for f in alarm.fired] == [8, 16]  # two real measurements each, never one counted twice

@@ -11,12 +11,15 @@ it finds them by type (:class:`~lightning_vrob.callbacks.view_swap.ViewSwapCallb
 :meth:`StepSchedule.raised <lightning_vrob.callbacks._schedule.StepSchedule.raised>` and
 :meth:`StepSchedule.yielding_to <lightning_vrob.callbacks._schedule.StepSchedule.yielding_to>`, so AT and swap
 stay exclusive; the callbacks save their own windows, so a resumed run continues with the raised probability.
+:func:`replay_alarm` runs the same decision offline over a logged sequence of shares (e.g. a run's ``metrics.csv``)
+and returns what the callback would have recorded (:class:`AlarmReplay`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal, TypeVar
 
 import lightning as L
@@ -24,7 +27,7 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_warn
 from typing_extensions import override
 
-from lightning_vrob._checks import is_real
+from lightning_vrob._checks import is_int, is_real
 from lightning_vrob.callbacks._common import NamedCallback, warn_if_metrics_collide
 from lightning_vrob.callbacks._schedule import validate_int
 from lightning_vrob.callbacks.fast_at import FastATCallback
@@ -36,6 +39,122 @@ _C = TypeVar("_C", bound=Callback)
 def _peers(trainer: Any, cls: type[_C]) -> list[_C]:
     """The trainer's callbacks that are instances of ``cls`` (subclasses included), in list order."""
     return [cb for cb in getattr(trainer, "callbacks", []) if isinstance(cb, cls)]
+
+
+_Direction = Literal["wrist", "third"]
+
+
+def _check_decision_args(low: Any, high: Any, patience: Any, require: Any) -> tuple[float, float, int]:
+    """Validate the decision arguments shared by :class:`CollapseAlarm` and :func:`replay_alarm`.
+
+    Returns:
+        ``(low, high, patience)`` as float, float, int.
+
+    Raises:
+        ValueError: an argument is out of range (the message names it and its value).
+    """
+    for name, v in (("low", low), ("high", high)):
+        if not is_real(v, 0, 1):
+            raise ValueError(f"{name}: expected a number in [0, 1], got {v!r}")
+    if not low < high:
+        raise ValueError(f"low, high: expected low < high, got low={low!r}, high={high!r}")
+    patience = validate_int("patience", patience, minimum=1)
+    if require not in ("any", "all"):
+        raise ValueError(f"require: expected 'any' or 'all', got {require!r}")
+    return float(low), float(high), patience
+
+
+def _check_monitors(monitors: Any) -> None:
+    """Check that ``monitors`` is a non-empty sequence of metric names.
+
+    Raises:
+        ValueError: it is not (the message names it and its value).
+    """
+    if isinstance(monitors, str) or not monitors or not all(isinstance(m, str) and m for m in monitors):
+        raise ValueError(f"monitors: expected a non-empty sequence of metric names, got {monitors!r}")
+
+
+def _finite_shares(monitors: Sequence[str], get: Callable[[str], Any]) -> tuple[dict[str, float], list[str]]:
+    """The monitored values that are present and finite, and the names of those that are not.
+
+    Args:
+        monitors: metric names, in order.
+        get: returns a metric's value (a number, a 0-d tensor, or None when it is missing).
+
+    Returns:
+        ``({name: value}, [missing or non-finite names])``.
+    """
+    values: dict[str, float] = {}
+    missing: list[str] = []
+    for m in monitors:
+        v = get(m)
+        v = float(v) if v is not None else float("nan")
+        if math.isfinite(v):
+            values[m] = v
+        else:
+            missing.append(m)
+    return values, missing
+
+
+def _classify(values: Mapping[str, float], low: float, high: float, require: str) -> _Direction | None:
+    """Collapse direction of one validation's shares: ``"wrist"``, ``"third"`` or None (healthy or mixed)."""
+    flags: list[_Direction | None] = [("wrist" if v < low else "third" if v > high else None) for v in values.values()]
+    if require == "all":
+        return flags[0] if flags and flags[0] is not None and all(f == flags[0] for f in flags) else None
+    seen = {f for f in flags if f is not None}
+    return seen.pop() if len(seen) == 1 else None
+
+
+@dataclasses.dataclass(frozen=True)
+class _Decision:
+    """One counted validation: its verdict, the streak it leaves and whether the alarm fires."""
+
+    verdict: _Direction | None  # this validation's collapse direction (None: healthy or mixed)
+    count: int  # length of the streak including this validation (what is logged and kept in the history)
+    direction: _Direction | None  # direction of the streak
+    fired: _Direction | None  # the streak's direction when it reaches ``patience`` here, else None
+
+    @property
+    def next_count(self) -> int:
+        """The streak carried to the next validation: restarted after a firing."""
+        return 0 if self.fired is not None else self.count
+
+
+def _decide(
+    values: Mapping[str, float],
+    count: int,
+    direction: _Direction | None,
+    *,
+    low: float,
+    high: float,
+    patience: int,
+    require: str,
+) -> _Decision:
+    """The alarm's decision at one validation with at least one finite monitored share.
+
+    A healthy or mixed validation resets the streak, one in the streak's direction extends it, one in the other
+    direction starts a new streak; the alarm fires when the streak reaches ``patience``.
+
+    Args:
+        values: the finite monitored shares of this validation (non-empty).
+        count: the streak carried from the previous counted validation.
+        direction: that streak's direction.
+        low: lower edge of the healthy band.
+        high: upper edge of the healthy band.
+        patience: streak length that fires.
+        require: ``"any"`` or ``"all"``.
+
+    Returns:
+        The :class:`_Decision`.
+    """
+    verdict = _classify(values, low, high, require)
+    if verdict is None:
+        count, direction = 0, None
+    elif verdict == direction:
+        count += 1
+    else:
+        count, direction = 1, verdict
+    return _Decision(verdict, count, direction, direction if count >= patience else None)
 
 
 class CollapseAlarm(NamedCallback):
@@ -55,7 +174,10 @@ class CollapseAlarm(NamedCallback):
     alarm fires once: a warning
     naming the values, then the ``action``; the count then restarts, so a persisting collapse fires again
     after another ``patience`` validations. Validations where no monitored metric is available are
-    skipped (they neither count nor reset).
+    skipped (they neither count nor reset). A monitor not logged during this validation (a
+    ``ViewRelianceProbe(every_n_epochs=k)`` that did not run: ``trainer.callback_metrics`` still holds its previous
+    value) is stale and left out the same way, so the streak counts probe measurements, never one measurement twice.
+    :func:`replay_alarm` runs the same decision offline over logged values.
 
     Why these defaults: the paper's gradient analysis (Appendix C) finds a third-view share of 0.435 while
     the policy still uses both views and 0.146 once it has become wrist-dominant; a share outside
@@ -109,34 +231,24 @@ class CollapseAlarm(NamedCallback):
         name: str | None = None,
     ) -> None:
         super().__init__(name)
-        if isinstance(monitors, str) or not monitors or not all(isinstance(m, str) and m for m in monitors):
-            raise ValueError(f"monitors: expected a non-empty sequence of metric names, got {monitors!r}")
-        for name, v in (
-            ("low", low),
-            ("high", high),
-            ("swap_increment", swap_increment),
-            ("max_swap_prob", max_swap_prob),
-        ):
+        _check_monitors(monitors)
+        self._low, self._high, self._patience = _check_decision_args(low, high, patience, require)
+        for name, v in (("swap_increment", swap_increment), ("max_swap_prob", max_swap_prob)):
             if not is_real(v, 0, 1):
                 raise ValueError(f"{name}: expected a number in [0, 1], got {v!r}")
-        if not low < high:
-            raise ValueError(f"low, high: expected low < high, got low={low!r}, high={high!r}")
-        self._patience = validate_int("patience", patience, minimum=1)
-        if require not in ("any", "all"):
-            raise ValueError(f"require: expected 'any' or 'all', got {require!r}")
         if action not in ("warn", "stop", "swap"):
             raise ValueError(f"action: expected 'warn', 'stop' or 'swap', got {action!r}")
         if action == "swap" and swap_increment <= 0:
             raise ValueError(f"swap_increment: expected > 0 with action='swap', got {swap_increment!r}")
         self._monitors = tuple(monitors)
-        self._low, self._high = float(low), float(high)
         self._require = require
         self._action = action
         self._swap_increment = float(swap_increment)
         self._max_swap_prob = float(max_swap_prob)
         self._count = 0
-        self._direction: str | None = None
+        self._direction: _Direction | None = None
         self._missing_warned = False
+        self._before: dict[str, Any] = {}  # the monitors' tensors when the current validation started
         self.fired: list[dict[str, Any]] = []
         """One entry per firing: ``step``, ``direction`` (``"wrist"`` or ``"third"`` dominant) and the values."""
         self.history: list[dict[str, Any]] = []
@@ -165,11 +277,7 @@ class CollapseAlarm(NamedCallback):
 
     def classify(self, values: Mapping[str, float]) -> str | None:
         """Collapse direction of one validation's shares: ``"wrist"``, ``"third"`` or None (healthy/mixed)."""
-        flags = [("wrist" if v < self._low else "third" if v > self._high else None) for v in values.values()]
-        if self._require == "all":
-            return flags[0] if flags and flags[0] is not None and all(f == flags[0] for f in flags) else None
-        seen = {f for f in flags if f is not None}
-        return seen.pop() if len(seen) == 1 else None
+        return _classify(values, self._low, self._high, self._require)
 
     @override
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
@@ -183,39 +291,40 @@ class CollapseAlarm(NamedCallback):
     def update(self, trainer: Any) -> str | None:
         """Read the monitored metrics, update the streak and fire if due; returns the direction when it fires."""
         metrics = trainer.callback_metrics
-        values: dict[str, float] = {}
-        for m in self._monitors:
-            v = metrics.get(m)
-            v = float(v) if v is not None else float("nan")
-            if math.isfinite(v):
-                values[m] = v
-            elif not self._missing_warned:
-                rank_zero_warn(
-                    f"CollapseAlarm: metric {m!r} is missing or not finite at step {trainer.global_step}; it is left "
-                    "out of this validation's decision (is ViewRelianceProbe among the callbacks? "
-                    "blackout_share_third is nan when no black-out raises the loss). Available: "
-                    f"{sorted(k for k in metrics if k.startswith('val/'))} (warned once)"
-                )
-                self._missing_warned = True
+        before = self._before
+        # Lightning keeps an unlogged metric's tensor object in callback_metrics: the same object as at the start of
+        # this validation means nothing logged it since (a probe that did not run); a fresh log is a new tensor
+        stale = {k for k, v in before.items() if v is not None and metrics.get(k) is v}
+        self._before = {}
+        values, missing = _finite_shares([m for m in self._monitors if m not in stale], metrics.get)
+        if stale and not values:
+            return None
+        if missing and not self._missing_warned:
+            rank_zero_warn(
+                f"CollapseAlarm: metric {missing[0]!r} is missing or not finite at step {trainer.global_step}; it is "
+                "left out of this validation's decision (is ViewRelianceProbe among the callbacks? "
+                "blackout_share_third is nan when no black-out raises the loss). Available: "
+                f"{sorted(k for k in metrics if k.startswith('val/'))} (warned once)"
+            )
+            self._missing_warned = True
         if not values:
             return None
-        direction = self.classify(values)
-        if direction is None:
-            self._count, self._direction = 0, None
-        elif direction == self._direction:
-            self._count += 1
-        else:
-            self._count, self._direction = 1, direction
-        self.history.append({"step": int(trainer.global_step), "direction": direction, "count": self._count})
+        d = _decide(
+            values,
+            self._count,
+            self._direction,
+            low=self._low,
+            high=self._high,
+            patience=self._patience,
+            require=self._require,
+        )
+        self._count, self._direction = d.next_count, d.direction  # the same state flow as replay_alarm
+        self.history.append({"step": int(trainer.global_step), "direction": d.verdict, "count": d.count})
         for logger in getattr(trainer, "loggers", []):
-            logger.log_metrics(
-                {f"{self.metrics_prefix}/consecutive": float(self._count)}, step=int(trainer.global_step)
-            )
-        if self._count < self._patience:
+            logger.log_metrics({f"{self.metrics_prefix}/consecutive": float(d.count)}, step=int(trainer.global_step))
+        if d.fired is None:
             return None
-        assert self._direction is not None
-        fired = self._direction
-        self._count = 0
+        fired = d.fired
         self.fired.append({"step": int(trainer.global_step), "direction": fired, "values": values})
         shown = ", ".join(f"{k}={v:.3f}" for k, v in values.items())
         rank_zero_warn(
@@ -228,6 +337,10 @@ class CollapseAlarm(NamedCallback):
             for old, new in raise_swap_probability(trainer, self._swap_increment, self._max_swap_prob):
                 rank_zero_warn(f"CollapseAlarm: ViewSwapCallback probability {old:.3f} -> {new:.3f}")
         return fired
+
+    @override
+    def on_validation_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self._before = {k: trainer.callback_metrics.get(k) for k in self._monitors}
 
     @override
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
@@ -254,6 +367,131 @@ class CollapseAlarm(NamedCallback):
         self.history = [dict(h) for h in state_dict.get("history", [])]
 
 
+@dataclasses.dataclass(frozen=True)
+class AlarmReplay:
+    """What a :class:`CollapseAlarm` would have recorded over a logged sequence of validations.
+
+    Attributes:
+        history: one entry per counted validation, as :attr:`CollapseAlarm.history` (``step``, ``direction``
+            of that validation or None, ``count``: the streak including it).
+        fired: one entry per firing, as :attr:`CollapseAlarm.fired` (``step``, ``direction``, ``values``).
+        skipped: steps of the validations with no finite monitored value (neither counted nor reset).
+    """
+
+    history: list[dict[str, Any]]
+    fired: list[dict[str, Any]]
+    skipped: list[int]
+
+    @property
+    def fired_steps(self) -> list[int]:
+        """Steps at which the alarm fires, in order."""
+        return [f["step"] for f in self.fired]
+
+    @property
+    def counts(self) -> dict[int, int]:
+        """Streak length at each counted validation's step."""
+        return {h["step"]: h["count"] for h in self.history}
+
+
+def _is_list_like(x: Any) -> bool:
+    """A sized, ordered collection that is not a string or a mapping (a list, tuple, range, numpy array ...)."""
+    return not isinstance(x, (str, bytes, Mapping)) and hasattr(x, "__len__") and hasattr(x, "__getitem__")
+
+
+def _rows(values: Any) -> tuple[list[Mapping[str, Any]], list[str]]:
+    """Per-validation value mappings and the metric names seen, in first-seen order (checks ``values``)."""
+    if isinstance(values, Mapping):
+        if not values or not all(isinstance(k, str) and _is_list_like(v) for k, v in values.items()):
+            raise ValueError(
+                f"values: expected a non-empty mapping of metric names to sequences of values, got {values!r}"
+            )
+        lengths = {k: len(v) for k, v in values.items()}
+        if len(set(lengths.values())) > 1:
+            raise ValueError(f"values: expected sequences of one length, got lengths {lengths}")
+        columns = {k: list(v) for k, v in values.items()}
+        n = next(iter(lengths.values()))
+        return [{k: v[i] for k, v in columns.items()} for i in range(n)], list(values)
+    if not _is_list_like(values) or not all(isinstance(r, Mapping) for r in values):
+        raise ValueError(
+            "values: expected a mapping of metric names to sequences or a sequence of per-validation mappings, "
+            f"got {type(values).__name__}"
+        )
+    return list(values), list(dict.fromkeys(k for r in values for k in r))
+
+
+def replay_alarm(
+    values: Mapping[str, Sequence[Any]] | Sequence[Mapping[str, Any]],
+    steps: Sequence[int],
+    *,
+    monitors: Sequence[str] | None = None,
+    low: float = 0.2,
+    high: float = 0.8,
+    patience: int = 3,
+    require: Literal["any", "all"] = "any",
+) -> AlarmReplay:
+    """Replay :class:`CollapseAlarm`'s decision over logged validations, without a trainer.
+
+    The same code decides as in the callback (the finite-value filter, the band, the streak and its restart after
+    a firing), so for the values a callback saw at its validations the result equals its ``history`` and
+    ``fired``; it warns and acts on nothing. Missing (None) or non-finite values are left out of a validation's
+    decision; a validation without any finite monitored value is skipped (listed in :attr:`AlarmReplay.skipped`).
+
+    Args:
+        values: the monitored shares per validation: ``{metric: [value per validation]}`` or one mapping per
+            validation (``{metric: value}``, e.g. rows of a ``metrics.csv``).
+        steps: the trainer's ``global_step`` at each validation, one per entry of ``values``.
+        monitors: the metric names to decide on (None: every name in ``values``, in first-seen order).
+        low: lower edge of the healthy band (share below: wrist-dominant).
+        high: upper edge of the healthy band (share above: third-dominant).
+        patience: consecutive collapsed validations before firing.
+        require: ``"any"`` or ``"all"`` monitored shares out of band.
+
+    Returns:
+        The :class:`AlarmReplay`.
+
+    Raises:
+        ValueError: ``values`` is neither form or its sequences differ in length; ``steps`` does not give one
+            integer per validation; ``monitors`` is empty or not names; ``low``, ``high``, ``patience`` or
+            ``require`` is out of range (the same messages as :class:`CollapseAlarm`).
+
+    Example:
+        >>> r = replay_alarm({"val/probe/grad_share_third": [0.5, 0.1, 0.1, 0.1]}, [1000, 2000, 3000, 4000], patience=2)
+        >>> r.fired_steps, r.counts
+        ([3000], {1000: 0, 2000: 1, 3000: 2, 4000: 1})
+    """
+    low, high, patience = _check_decision_args(low, high, patience, require)
+    rows, names = _rows(values)
+    if not _is_list_like(steps) or len(steps) != len(rows):
+        got = f"{len(steps)} steps" if _is_list_like(steps) else repr(steps)
+        raise ValueError(f"steps: expected one step per validation ({len(rows)}), got {got}")
+    bad_step = next((s for s in steps if not is_int(s, numpy=True)), None)
+    if bad_step is not None:
+        raise ValueError(f"steps: expected integers (the trainer's global_step), got {bad_step!r}")
+    if monitors is None:
+        monitors = names
+    _check_monitors(monitors)
+    count = 0
+    direction: _Direction | None = None
+    history: list[dict[str, Any]] = []
+    fired: list[dict[str, Any]] = []
+    skipped: list[int] = []
+    for step, row in zip(steps, rows, strict=True):
+        try:
+            shares, _ = _finite_shares(monitors, row.get)
+        except (TypeError, ValueError) as err:
+            bad = {m: row.get(m) for m in monitors}
+            raise ValueError(f"values: expected numbers or None, got {bad!r} at step {step!r}") from err
+        if not shares:
+            skipped.append(int(step))
+            continue
+        d = _decide(shares, count, direction, low=low, high=high, patience=patience, require=require)
+        count, direction = d.next_count, d.direction  # the same state flow as CollapseAlarm.update
+        history.append({"step": int(step), "direction": d.verdict, "count": d.count})
+        if d.fired is not None:
+            fired.append({"step": int(step), "direction": d.fired, "values": shares})
+    return AlarmReplay(history, fired, skipped)
+
+
 def raise_swap_probability(trainer: Any, increment: float, max_prob: float = 1.0) -> list[tuple[float, float]]:
     """Raise the step probability of every ``ViewSwapCallback`` of ``trainer`` by ``increment`` (capped).
 
@@ -277,4 +515,4 @@ def raise_swap_probability(trainer: Any, increment: float, max_prob: float = 1.0
     return changes
 
 
-__all__ = ["CollapseAlarm", "raise_swap_probability"]
+__all__ = ["AlarmReplay", "CollapseAlarm", "raise_swap_probability", "replay_alarm"]
