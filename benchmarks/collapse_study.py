@@ -212,6 +212,7 @@ class Protocol:
     max_steps: int | None = None  # rollout step limit (None: the suite's, 220 for libero_spatial)
     seeds: int = 3
     severity_override: dict[str, int] | None = None
+    episodes_per_task: int | None = None  # demos per task (None: the preset's)
 
     def __post_init__(self) -> None:
         if not 0 < self.sft_steps < self.steps:
@@ -251,6 +252,8 @@ def recipe_configs(run_: Run, p: Protocol, output_dir: Path | None = None) -> di
     )  # fmt: skip
     g["data"]["tasks"] = list(p.tasks)  # the study's tasks are trained and evaluated
     g["data"]["seed"] = 0  # the same demos, split and data order for every run: seeds vary the initialisation
+    if p.episodes_per_task is not None:
+        g["data"]["episodes_per_task"] = p.episodes_per_task
     g["rollout"]["enabled"] = False  # rolled out per checkpoint below, resumably
     g["probe"].update(enabled=True, at_start=True)
     g["at"], g["swap"] = dict(run_.at), dict(run_.swap)
@@ -327,7 +330,7 @@ def check_data(p: Protocol) -> dict[str, str]:
     """Fingerprint the demos; record it on the study's first training, refuse a training on other demos."""
     if p.out in _DATA_CHECKED:
         return _DATA_CHECKED[p.out]
-    episodes = study_preset(p.out)["data"].get("episodes_per_task")
+    episodes = p.episodes_per_task or study_preset(p.out)["data"].get("episodes_per_task")
     got = fingerprint(demo_paths(p), episodes)
     path = p.out / "data.json"
     if path.is_file():
@@ -982,7 +985,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace
                     help=f"results folder (default {DEFAULT_OUT.relative_to(REPO)}: committed, checkpoints "
                          f"git-ignored; --quick: {QUICK_OUT.relative_to(REPO)})")  # fmt: skip
     ap.add_argument("--quick", action="store_true",
-                    help="every stage at toy size (< 15 min): 3 runs x 300 steps, 1 task x 1 init state, 40-step "
+                    help="every stage at toy size: 3 runs x 200 steps on 4 demos, 1 task x 1 init state, 40-step "
                          "episodes, severities 1 and 3")  # fmt: skip
     ap.add_argument("--steps", type=int, default=5000)
     ap.add_argument("--sft-steps", type=int, default=2000, help="SFT steps before the SFT->X continuations")
@@ -1011,8 +1014,9 @@ def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace
     )  # fmt: skip
     if a.quick:
         kw.update(
-            out=QUICK_OUT if a.out is None else a.out.with_name(a.out.name + "_quick"), steps=300, sft_steps=100, ckpt_every=100, eval_steps=(100, 300),
+            out=QUICK_OUT if a.out is None else a.out.with_name(a.out.name + "_quick"), steps=200, sft_steps=100, ckpt_every=100, eval_steps=(100, 200),
             tasks=(0,), init_states=(30,), sweep_init_states=(30,), seen_init_states=(1,), severities=(1, 3), max_steps=40, seeds=1,
+            episodes_per_task=4,
         )  # fmt: skip
     try:
         return Protocol(**kw), a

@@ -295,11 +295,11 @@ def test_quick_study_runs_every_stage(study, tmp_path, capsys):
     quick = tmp_path / "study_quick"
     assert {"train", "eval", "copy", "seen", "sweep", "final"} <= set(kinds)
     summary = json.loads((quick / "summary.json").read_text())
-    assert summary["protocol"]["steps"] == 300 and set(summary["severity"]) == set(study.SHIFT_AXES)
+    assert summary["protocol"]["steps"] == 200 and set(summary["severity"]) == set(study.SHIFT_AXES)
     for key in ("sft_s0", "direct_at_s0", "sft_swap_s0"):
-        views = (quick / key / "eval" / "step=300" / "views.jsonl").read_text().splitlines()
+        views = (quick / key / "eval" / "step=200" / "views.jsonl").read_text().splitlines()
         assert len(views) == len(study.CHECKPOINT_CONDITIONS)
-        final = [json.loads(r) for r in (quick / key / "eval" / "step=300" / "final.jsonl").read_text().splitlines()]
+        final = [json.loads(r) for r in (quick / key / "eval" / "step=200" / "final.jsonl").read_text().splitlines()]
         chosen = {a: summary["severity"][a]["severity"] for a in study.SHIFT_AXES}
         assert {r["condition"]: r["severity"] for r in final if r["condition"] in chosen} == chosen
         assert {r["condition"] for r in final} == {*study.FINAL_VIEW_CONDITIONS, *study.SHIFT_AXES}
@@ -308,7 +308,7 @@ def test_quick_study_runs_every_stage(study, tmp_path, capsys):
     ).read_bytes()
     table = (quick / "report" / "table.md").read_text()
     assert "sft_swap_s0" in table and "Attack placement" in table and "global_step" not in table
-    assert summary["seen"]["sft_s0@300"]["n"] == 1
+    assert summary["seen"]["sft_s0@200"]["n"] == 1
     # a rerun finds everything done: no job runs (copies and the sweep included), no training, no episode
     capsys.readouterr()
     kinds.clear()
@@ -321,7 +321,7 @@ def test_quick_study_runs_every_stage(study, tmp_path, capsys):
     # for value, so pairing changes nothing a run learns
     for ckpt in (quick / "direct_at_s0" / "checkpoints").glob("*.ckpt"):
         ckpt.unlink()
-    final_path = quick / "direct_at_s0" / "eval" / "step=300" / "final.jsonl"
+    final_path = quick / "direct_at_s0" / "eval" / "step=200" / "final.jsonl"
     lines = final_path.read_text().splitlines(keepends=True)
     final_path.write_text("".join(lines[:-1]))
     assert study.main(argv) == 0
@@ -330,7 +330,7 @@ def test_quick_study_runs_every_stage(study, tmp_path, capsys):
     # the same policy: the episode rolled out again ends as it did the first time (timings aside)
     outcome = lambda rows: sorted((r["condition"], r["init_state"], r["success"], r["steps"]) for r in rows)  # noqa: E731
     assert outcome(map(json.loads, final_path.read_text().splitlines())) == outcome(map(json.loads, lines))
-    assert (quick / "direct_at_s0" / "checkpoints" / "step000300.ckpt").is_file()
+    assert (quick / "direct_at_s0" / "checkpoints" / "step000200.ckpt").is_file()
     assert not (quick / study.REBUILD_DIR / "direct_at_s0").exists()
 
 
