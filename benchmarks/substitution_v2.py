@@ -47,6 +47,17 @@ def v2_records(run: str) -> list[dict[str, Any]]:
     return [r for f in ("views.jsonl", "final.jsonl") if (folder / f).is_file() for r in read_jsonl(folder / f).rows]
 
 
+def last_probe(run: str) -> dict[str, float]:
+    """The offline probe's shares at the run's last validation (its ``metrics.csv``), to set beside the closed loop."""
+    import csv
+
+    path = STUDY / run / "csv" / "metrics.csv"
+    rows = [r for r in csv.DictReader(path.open())] if path.is_file() else []
+    rows = [r for r in rows if r.get("val/probe/blackout_share_third")]
+    keys = ("val/probe/blackout_share_third", "val/probe/grad_share_third")
+    return {k.rsplit("/", 1)[1]: float(rows[-1][k]) for k in keys if rows and rows[-1].get(k)}
+
+
 def table(runs: list[str], out: Path) -> dict[str, Any]:
     from lightning_vrob._jsonio import read_jsonl
     from lightning_vrob.metrics import mcnemar_exact, regime, wilson_interval
@@ -81,7 +92,7 @@ def table(runs: list[str], out: Path) -> dict[str, Any]:
                 keys = sorted(set(a) & set(b))
                 if keys:  # b10: episodes solved under substitution and lost under the other removal
                     tests[f"swap_{view} vs {other}_{view}"] = mcnemar_exact([a[x] for x in keys], [b[x] for x in keys])
-        summary[run] = {"cells": cells, "regimes": regimes, "mcnemar": tests}
+        summary[run] = {"cells": cells, "regimes": regimes, "mcnemar": tests, "probe": last_probe(run)}
 
         def f(c: str, cells: dict[str, Any] = cells) -> str:
             x = cells[c]
