@@ -90,15 +90,43 @@ def test_bank_from_a_dataset_reads_upright_frames_as_stored(demos: Path) -> None
     assert len(bank.episodes) == 6 and {e.task for e in bank.episodes} == {("libero_spatial", t) for t in range(3)}
     assert SubstitutionBank.from_dataset(ds, per_task=2, seed=3).fingerprint == bank.fingerprint
     ep = bank.episodes[0]
+    assert ep.frames is None and not bank._loaded  # read when a substitute is first needed, not when built
+    frames = bank._frames_of(ep)
     g = next(g for g, info in zip(ds.episode_ids, ds.episodes, strict=True) if ep.name.endswith("/" + info.key)
              and (info.benchmark_suite, info.benchmark_task_id) == ep.task)  # fmt: skip
     si, e = ds._ep_src[g]
     raw = ds.sources[si].read_frame(e, 5)
-    assert ep.frames["third"].shape[1:] == (16, 16, 3) and ep.length == ds.all_episodes[g].length
+    assert frames["third"].shape[1:] == (16, 16, 3) and ep.length == ds.all_episodes[g].length
     # LIBERO stores frames upside down: the bank holds them upright, as the simulator renders them
-    np.testing.assert_array_equal(ep.frames["wrist"][5], raw["wrist"][::-1, ::-1])
+    np.testing.assert_array_equal(frames["wrist"][5], raw["wrist"][::-1, ::-1])
     with pytest.raises(ValueError, match="per_task: expected an int >= 1"):
         SubstitutionBank.from_dataset(ds, per_task=0)
+
+
+def test_lazy_demos_are_read_on_use_and_only_a_few_kept() -> None:
+    reads: list[str] = []
+
+    def loader(name: str, value: int):
+        def load():
+            reads.append(name)
+            return {v: np.full((5, 4, 4, 3), value, np.uint8) for v in ("third", "wrist")}
+
+        return load
+
+    eps = [BankEpisode(("s", t), f"do {t}", f"t{t}", load=loader(f"t{t}", t), length=5) for t in range(12)]
+    bank = SubstitutionBank(eps)
+    specs = [EpisodeSpec("s", 99, i) for i in range(60)]
+    for spec in specs:
+        assert bank.frame(spec, "third", 2)[0, 0, 0] == int(bank.choose(spec).name[1:])
+    assert len(bank._loaded) <= 8 and len(reads) >= 12  # every demo read when used, at most 8 held at once
+    n = len(reads)
+    bank.frame(specs[-1], "wrist", 0)  # the last one used is still held: no second read
+    assert len(reads) == n
+    bad = BankEpisode(("s", 0), "x", "bad", load=lambda: {"third": np.zeros((3, 4, 4, 3), np.uint8)}, length=3)
+    with pytest.raises(ValueError, match="'bad' needs frames of both views"):
+        SubstitutionBank([bad, eps[1]])._frames_of(bad)
+    with pytest.raises(ValueError, match="needs its frames or a load"):
+        BankEpisode(("s", 0), "x", "none")
 
 
 def test_runner_batch_edit_replaces_only_the_swapped_rows() -> None:

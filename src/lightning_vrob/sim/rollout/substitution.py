@@ -14,10 +14,12 @@ trained on the same demos evaluate against the same substitutes; :attr:`Substitu
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import random
-from collections.abc import Mapping, Sequence
+from collections import OrderedDict
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -28,26 +30,47 @@ from lightning_vrob.conditions import VIEW_NAMES
 
 __all__ = ["BankEpisode", "SubstitutionBank"]
 
+_KEEP_LOADED = 8
+"""Lazily read demos kept in memory (a run holds one substitute demo per busy worker)."""
+
+
+def _check_frames(ep: Any, frames: Mapping[str, np.ndarray]) -> None:
+    shapes = {v: getattr(frames.get(v), "shape", None) for v in VIEW_NAMES}
+    ok = all(s is not None and len(s) == 4 and s[-1] == 3 for s in shapes.values())
+    if not ok or {s[0] for s in shapes.values() if s} != {ep.length} or ep.length < 1:
+        raise ValueError(
+            f"episodes: {ep.name!r} needs frames of both views {list(VIEW_NAMES)} as (L, H, W, 3) arrays of one "
+            f"length L = {ep.length} >= 1, got shapes {shapes}"
+        )
+
 
 @dataclass(frozen=True)
 class BankEpisode:
-    """One demo of the bank: its task, name and upright frames ``{view: (L, H, W, 3) uint8}``.
+    """One demo of the bank: its task, name and upright frames ``{view: (L, H, W, 3) uint8}``, held or read on use.
 
     Attributes:
         task: ``(suite, task_id)`` of the benchmark task when the data records it, else ``(task group, -1)``.
         instruction: the demo's instruction (a different instruction is a different task when ids are unknown).
         name: the episode's name in its source (``"<file>/demo_3"``), for the fingerprint and the records.
-        frames: ``{"third": (L, H, W, 3), "wrist": (L, H, W, 3)}`` uint8, upright, as stored.
+        frames: ``{"third": (L, H, W, 3), "wrist": (L, H, W, 3)}`` uint8, upright, as stored; or None with ``load``.
+        load: reads ``frames`` when first needed (the bank keeps the few in use, not every demo's frames: two demos
+            of 40 tasks at 224 px would be ~6 GB).
+        length: L; derived from ``frames`` when they are given.
     """
 
     task: tuple[str, int]
     instruction: str
     name: str
-    frames: Mapping[str, np.ndarray]
+    frames: Mapping[str, np.ndarray] | None = None
+    load: Callable[[], Mapping[str, np.ndarray]] | None = None
+    length: int = 0
 
-    @property
-    def length(self) -> int:
-        return int(self.frames[VIEW_NAMES[0]].shape[0])
+    def __post_init__(self) -> None:
+        if self.frames is not None:
+            first = getattr(self.frames.get(VIEW_NAMES[0]), "shape", (0,))
+            object.__setattr__(self, "length", int(first[0]) if len(first) else 0)
+        elif self.load is None:
+            raise ValueError(f"frames: BankEpisode {self.name!r} needs its frames or a load() that reads them")
 
 
 class SubstitutionBank:
@@ -66,13 +89,10 @@ class SubstitutionBank:
             raise ValueError(f"seed: expected an int >= 0, got {seed!r}")
         eps = sorted(episodes, key=lambda e: (e.task, e.name))
         for e in eps:
-            shapes = {v: getattr(e.frames.get(v), "shape", None) for v in VIEW_NAMES}
-            ok = all(s is not None and len(s) == 4 and s[-1] == 3 for s in shapes.values())
-            if not ok or len({s[0] for s in shapes.values() if s}) != 1 or e.length < 1:
-                raise ValueError(
-                    f"episodes: {e.name!r} needs frames of both views {list(VIEW_NAMES)} as (L, H, W, 3) arrays of "
-                    f"one length L >= 1, got shapes {shapes}"
-                )
+            if e.frames is not None:
+                _check_frames(e, e.frames)
+            elif e.length < 1:
+                raise ValueError(f"episodes: {e.name!r} has length {e.length}; expected >= 1")
         if len({e.task for e in eps}) < 2:
             raise ValueError(
                 f"episodes: a substitute comes from another task's demo, so the bank needs demos of at least two "
@@ -83,6 +103,7 @@ class SubstitutionBank:
         ident = [(e.task, e.name, e.instruction, e.length) for e in eps] + [("seed", self.seed)]
         self.fingerprint: str = hashlib.sha256(json.dumps(ident).encode()).hexdigest()[:16]
         """Which demos and seed: two banks with one fingerprint hand every episode the same substitute."""
+        self._loaded: OrderedDict[str, Mapping[str, np.ndarray]] = OrderedDict()  # the lazily read demos in use
 
     # ------------------------------------------------------------------------------------------- building
     @classmethod
@@ -113,7 +134,8 @@ class SubstitutionBank:
             for p in picked:
                 info, g = dataset.episodes[p], dataset.episode_ids[p]
                 name = f"{info.path.rsplit('/', 1)[-1]}/{info.key}"
-                chosen.append(BankEpisode(task, info.instruction, name, dataset.episode_frames(g)))
+                load = functools.partial(dataset.episode_frames, g)
+                chosen.append(BankEpisode(task, info.instruction, name, load=load, length=int(info.length)))
         return cls(chosen, seed=seed)
 
     # ------------------------------------------------------------------------------------------- use
@@ -147,7 +169,20 @@ class SubstitutionBank:
         if not is_int(step, 0):
             raise ValueError(f"step: expected an int >= 0, got {step!r}")
         ep = self.choose(spec, instruction)
-        return ep.frames[view][min(int(step), ep.length - 1)]
+        return self._frames_of(ep)[view][min(int(step), ep.length - 1)]
+
+    def _frames_of(self, ep: BankEpisode) -> Mapping[str, np.ndarray]:
+        if ep.frames is not None:
+            return ep.frames
+        if ep.name not in self._loaded:
+            assert ep.load is not None
+            frames = ep.load()
+            _check_frames(ep, frames)
+            self._loaded[ep.name] = frames
+            while len(self._loaded) > _KEEP_LOADED:  # episodes run a few at a time: keep those, drop the oldest
+                self._loaded.popitem(last=False)
+        self._loaded.move_to_end(ep.name)
+        return self._loaded[ep.name]
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready: the fingerprint, the seed and the demos per task."""
