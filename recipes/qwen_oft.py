@@ -48,6 +48,7 @@ def main(
     probe: ProbeConfig = ProbeConfig(),  # noqa: B008
     rollout: RolloutConfig = RolloutConfig(),  # noqa: B008
     dry_run: bool = False,
+    prepare_data: bool = False,
 ) -> dict:
     """Train a two-camera Qwen3.5 + OFT policy, with optional Fast-AT / View Swap and view diagnostics.
 
@@ -61,8 +62,11 @@ def main(
         rollout: closed-loop LIBERO evaluation with shift axes and view interventions (held-out episodes).
         dry_run: validate every option, build the data module, policy, callbacks and Trainer, print what would
             run and exit, before any demo generation, file or training.
+        prepare_data: validate every option, generate (or find in the cache) the demonstrations, print their
+            paths and exit, before the run folder or any training (``recipes/side_by_side.py`` does this once
+            for the runs it starts).
     """
-    return run_and_print(data, model, train, at, swap, probe, rollout, dry_run=dry_run)
+    return run_and_print(data, model, train, at, swap, probe, rollout, dry_run=dry_run, prepare_data=prepare_data)
 
 
 if __name__ == "__main__":

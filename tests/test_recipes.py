@@ -202,7 +202,7 @@ def test_recipe_config_bundles_the_groups_run_takes(tmp_path):
 
     groups = [f.name for f in dataclasses.fields(RecipeConfig)]
     assert groups == ["data", "model", "train", "at", "swap", "probe", "rollout"]
-    assert [p for p in inspect.signature(run).parameters if p != "dry_run"] == groups
+    assert [p for p in inspect.signature(run).parameters if p not in ("dry_run", "prepare_data")] == groups
     assert list(dataclasses.asdict(RecipeConfig())) == groups
     assert validate_config(RecipeConfig(data=DataConfig(source="synthetic"))) == []
     # checked group by group, the first bad option named: data before train

@@ -9,7 +9,8 @@ are ignored. A missing file reads as empty. Bytes that are not UTF-8 are read as
 multi-byte character is skipped, not an error).
 
 :func:`to_json_value` turns a value into plain JSON data with one set of rules (see there); every file the package
-writes as JSON goes through it.
+writes as JSON goes through it. :func:`write_text_atomic` is the one atomic file write of the package's records
+(a temporary file beside the target, fsync, rename): a reader never sees a half-written file.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["INVALID", "NOT_OBJECT", "TORN", "JsonlRead", "read_jsonl", "to_json_value"]
+__all__ = ["INVALID", "NOT_OBJECT", "TORN", "JsonlRead", "read_jsonl", "write_text_atomic", "to_json_value"]
 
 TORN = "torn last line"
 """The reason for an unparsable last line of a file that does not end with a newline."""
@@ -153,3 +154,14 @@ def _convert(x: Any, ndigits: int | None, where: str) -> Any:
         f"{where}: expected JSON data (None, bool, int, float, str, a mapping, list, tuple, set, path, numpy scalar "
         f"or array), got {name}"
     )
+
+
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
+    """Write ``text`` to ``path`` through ``path.tmp`` and a rename, so a crash leaves the old file or the new one."""
+    path = os.fspath(path)
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)

@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
-import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -26,6 +25,7 @@ from typing import Any
 from lightning.pytorch.utilities import rank_zero_warn
 
 from lightning_vrob._jsonio import read_jsonl, to_json_value
+from lightning_vrob._jsonio import write_text_atomic as _write_atomic
 from lightning_vrob.metrics import EpisodeRecord, EvalSummary
 
 PARTIAL_GLOB = "episodes.partial.rank*.jsonl"
@@ -97,15 +97,6 @@ def done_records(
             if i is not None and 0 <= i < len(keys) and i not in out and key_of(rec) == keys[i]:
                 out[i] = rec
     return out
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with tmp.open("w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def write_json(path: Path, value: Any) -> None:

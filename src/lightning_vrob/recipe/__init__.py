@@ -150,6 +150,7 @@ def run(
     rollout: RolloutConfig,
     *,
     dry_run: bool = False,
+    prepare_data: bool = False,
 ) -> dict[str, Any]:
     """Train (and evaluate) one configuration; returns where its artefacts are and the final metrics.
 
@@ -157,6 +158,9 @@ def run(
         data, model, train, at, swap, probe, rollout: the configuration groups.
         dry_run: validate every option and build the data module, policy, callbacks and Trainer objects, then
             return a description of what would run, before any demo generation, file or training.
+        prepare_data: validate every option, generate (or find in the cache) the demonstrations, and return
+            their paths, without creating the run folder or training: several runs that read the same demos
+            (``recipes/side_by_side.py``) generate them once, before they start side by side.
 
     The run folder is ``train.output_dir/train.run_name`` after ``{recipe}`` (and ``{output_dir}`` in
     ``train.init_from``) are replaced (:func:`~lightning_vrob.recipe.build.expand_run_names`); a fresh run in a
@@ -192,6 +196,16 @@ def run(
 
     # every callback option is checked before anything is written or generated (cheap: no model, no data)
     build_callbacks(at, swap, probe, rollout, train, run_dir, rollout.init_states)
+    if prepare_data:
+        paths, used = make_data(plan, data, train.seed)
+        demo_inits = {f"{suite}/{task}": inits for (suite, task), inits in sorted(used.items())}
+        return {
+            "prepare_data": True,
+            "paths": [str(p) for p in paths],
+            "demo_init_states": demo_inits,
+            "warnings": warnings,
+            "seconds": round(time.perf_counter() - t0, 1),
+        }
     for line in prepare_run_dir(run_dir, train, dry_run=False):  # deletes the folder when overwrite says so
         print(line)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -229,18 +243,18 @@ def run(
     return out
 
 
-def run_and_print(*groups: Any, dry_run: bool = False) -> dict[str, Any]:
+def run_and_print(*groups: Any, dry_run: bool = False, prepare_data: bool = False) -> dict[str, Any]:
     """:func:`run` for a recipe script: print its result (the final clean success and the wall time), and exit
     with the message (status 1) on a bad option instead of a traceback."""
     import sys
 
     try:
-        out = run(*groups, dry_run=dry_run)
+        out = run(*groups, dry_run=dry_run, prepare_data=prepare_data)
     except RecipeConfigError as err:
         sys.exit(f"error: {err}")
-    shown = out if dry_run else {k: v for k, v in out.items() if k != "metrics"}
+    shown = out if dry_run or prepare_data else {k: v for k, v in out.items() if k != "metrics"}
     print(json.dumps(shown, indent=2, default=str))
-    if not dry_run:
+    if not (dry_run or prepare_data):
         if "val/rollout/clean/success" in out["metrics"]:
             print(f"val/rollout/clean/success = {out['metrics']['val/rollout/clean/success']:.3f}")
         print(f"wall time {out['wall_seconds']:.0f} s (training loop incl. evaluation {out['fit_seconds']:.0f} s)")

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 from typing import Any
 
+from lightning_vrob._jsonio import write_text_atomic
 from lightning_vrob.conditions import SHIFT_AXES
 
 __all__ = ["main", "parse_task_ids"]
@@ -92,9 +92,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     summary = {"suite": args.suite, "tasks": args.tasks, "per_axis": args.per_axis, "seed": args.seed,
                **plan.summary()}  # fmt: skip
-    tmp = out / "plan.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=1))
-    os.replace(tmp, out / "plan.json")
+    write_text_atomic(out / "plan.json", json.dumps(summary, indent=1))
     print(f"{len(plan.tasks)} official variants: {summary['variants']}; skipped: {summary['skipped']}")
     if not plan.tasks:
         return summary
