@@ -1,11 +1,11 @@
-# The README's main command: on the CPU testbed (cpu_policy.yaml: libero_spatial tasks 0-3, 24 scripted demos per
-# task, 8 px per-view random shift, small CNN policy at 64 px), train plain SFT for 4,500 steps and watch its reliance
-# on each camera checkpoint by checkpoint: closed-loop success on HELD-OUT episodes (init states 30-33 of each task,
-# never a demo's start: 16 episodes per condition) under clean and both black-outs at steps 1,500 / 3,000 / 4,500,
-# blur of each view at the last one, and the offline probe at every validation (and at step 0).
-# Same data, model and augmentation as cpu_policy.yaml; 4,500 steps instead of 5,000 and 16 instead of 40 episodes
-# per condition so that three evaluated checkpoints fit one sitting (timed in the README). The first run generates
-# the 96 demos first.
+# The README's main command trains this preset twice side by side (recipes/comparisons/cpu_demo.yaml: plain SFT and
+# Direct AT, Fast-AT l_inf 2/255), each on one core; alone (python recipes/qwen_oft.py --config <this file>) it is
+# the SFT arm. The CPU testbed of cpu_policy.yaml (libero_spatial tasks 0-3, 24 scripted demos per task, 8 px
+# per-view random shift, small CNN policy at 64 px), shortened so that two trainings and their evaluations fit one
+# sitting on 2 cores: 3,000 steps, closed-loop success on HELD-OUT episodes (init states 30-31 of each task, never a
+# demo's start: 8 episodes per condition) under clean and both black-outs at steps 1,000 / 2,000 / 3,000, and the
+# offline probe at every validation (and at step 0). The sizes were fixed by cost before any run of them (timed in
+# the README). The first run generates the 96 demos first.
 data:
   source: generate
   suites: [libero_spatial]
@@ -26,16 +26,16 @@ model:
   image_size: 64
   lr_backbone: 1.0e-3
   lr_head: 1.0e-3
-  warmup_steps: 225
+  warmup_steps: 150
 train:
-  max_steps: 4500
+  max_steps: 3000
   effective_batch_size: null
   precision: 32-true
   accelerator: cpu
   devices: 1
   run_name: "{recipe}_cpu_demo"
-  val_every_n_steps: 1500
-  checkpoint_every_n_steps: 1500
+  val_every_n_steps: 1000
+  checkpoint_every_n_steps: 1000
   limit_val_batches: 4
 probe:
   draws: 2
@@ -46,9 +46,8 @@ rollout:
   every_n_validations: 1
   suites: [libero_spatial]
   tasks: [0, 1, 2, 3]
-  init_states: [30, 31, 32, 33]
+  init_states: [30, 31]
   conditions: [clean, blackout_third, blackout_wrist]
-  final_conditions: [blur_third_6, blur_wrist_6]
   num_workers: 2
   frame_size: 128
   video_episodes: 1
