@@ -107,7 +107,8 @@ def official_variant_plan(
         task_ids: the (trained) tasks whose variants run, for every suite or per suite.
         variants: ``"all"`` (every runnable variant: the benchmark's full set) or ``N`` (a stratified subsample of at
             most N per axis and suite, drawn with ``seed``: the same variants at every evaluation).
-        axes: the axes (light and background are counted as skipped: they need LIBERO-Plus's ``assets.zip``).
+        axes: the axes (light and background need LIBERO-Plus's unpacked ``assets.zip`` at ``LIBERO_PLUS_ASSETS``;
+            without it they are counted as skipped).
         seed: the subsample's and the episodes' seed.
 
     Returns:

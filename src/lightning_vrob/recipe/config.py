@@ -320,9 +320,10 @@ class RolloutConfig:
             checkpoint, or ``all`` (conditions ``liberoplus_<axis>``; needs the ``liberoplus`` extra); null: none.
         official_final: evaluate every runnable official variant of ``suites`` x ``tasks`` once, at the last step
             (by the ``final`` evaluator; one episode per variant, the benchmark's protocol).
-        official_axes: the axes of both (light and background need LIBERO-Plus's ``assets.zip`` and are counted as
-            skipped). Non-layout variants start from init state 0 of their task, a start of the recipe's generated
-            demos: give ``train_overlap: warn`` to evaluate them (each evaluation then warns).
+        official_axes: the axes of both (light and background need LIBERO-Plus's unpacked ``assets.zip`` at
+            ``LIBERO_PLUS_ASSETS``; without it they are counted as skipped). Non-layout variants start from init state
+            0 of their task, a start of the recipe's generated demos: give ``train_overlap: warn`` to evaluate them
+            (each evaluation then warns).
         severity: shift severity 1-5 of the shift axes (null: the runner's default, 3).
         num_workers: simulator subprocesses.
         frame_size: rendered frame size fed to the policy.

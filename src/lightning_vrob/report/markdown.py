@@ -46,7 +46,7 @@ _HEADS = {
     "success_official": (
         "Success rates (%) on LIBERO-Plus's official variants (the benchmark's own task files, one episode per "
         "variant, conditions `liberoplus_<axis>`), [95 % Wilson interval] and n episodes; Original = `clean`. Total "
-        "pools every official variant run. Axes with no variant run (light and background need the benchmark's "
+        "pools every official variant run. Axes with no variant run (light and background without the benchmark's "
         f"assets.zip) are {_DASH} and do not enter Total: their skipped counts are in the evaluation's plan.json."
     ),
     "interventions": (
