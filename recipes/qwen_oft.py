@@ -6,7 +6,7 @@ Every option is documented in ``--help``; defaults are the paper's (Tables 6-7).
 
     python recipes/qwen_oft.py --config recipes/configs/sft.yaml            # SFT 30k
     python recipes/qwen_oft.py --config recipes/configs/direct_at.yaml      # Direct AT 30k
-    python recipes/qwen_oft.py --config recipes/configs/cpu_demo.yaml       # CPU testbed (small CNN), ~36 min on 2 cores
+    python recipes/qwen_oft.py --config recipes/configs/cpu_demo.yaml       # CPU testbed (small CNN), SFT arm of the main command
 
 Runs go to ``runs/<run_name>``, where ``{recipe}`` in a preset's run name is ``qwen_oft`` (``sft.yaml``:
 ``runs/qwen_oft_sft``; the continuations start from ``runs/qwen_oft_sft_init``), apart from the other recipe's
