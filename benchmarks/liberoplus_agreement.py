@@ -9,14 +9,19 @@ upstream ran. It prints, per task, the largest absolute difference of the agentv
 nullspace target, the flattened MuJoCo state after the reset and after 10 steps, and of both cameras' frames
 (after the reset and after step 10; noise tasks with the library's noise, its generator seeded as upstream
 seeded NumPy's). It also replays upstream's noise-function cases. ``tests/test_liberoplus_upstream.py`` asserts the
-same comparisons.
+same comparisons. When the fixture folder also holds ``assets_upstream.json`` (the light and background variants
+upstream built from ``benchmarks/fake_liberoplus_assets.py``'s folder), that folder is written again to a
+temporary directory from LIBERO's assets, checked against the recorded digest, and those variants are compared
+too (``tests/test_liberoplus_assets.py`` asserts them).
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 from lightning_vrob.sim.liberoplus_noise import NOISE_KINDS, liberoplus_noise  # noqa: E402
 
 FIXTURE = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "liberoplus"
+FAKE_ASSETS = Path(__file__).resolve().parent / "fake_liberoplus_assets.py"
 
 
 def load_fixture(folder: str | Path = FIXTURE) -> tuple[dict[str, Any], Any]:
@@ -59,12 +65,19 @@ def _pixels(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
 
 
 def compare_task(
-    entry: dict[str, Any], arrays: Any, wait_action: list[float], *, fast_render: bool = False, frames: bool = True
+    entry: dict[str, Any],
+    arrays: Any,
+    wait_action: list[float],
+    *,
+    fast_render: bool = False,
+    frames: bool = True,
+    assets_root: str | Path | None = None,
 ) -> dict[str, Any]:
     """Build one recorded variant in the library and compare it with upstream's recording.
 
     ``fast_render=False`` renders with MSAA as upstream does (the library's default ``fast_render=True`` turns it
-    off: edges differ by up to ~200/255 on ~8 % of the pixels); ``frames=False`` compares states only.
+    off: edges differ by up to ~200/255 on ~8 % of the pixels); ``frames=False`` compares states only;
+    ``assets_root``: the assets folder a light or background variant is built from.
     """
     from lightning_vrob.sim.liberoplus import liberoplus_tasks
     from lightning_vrob.sim.liberoplus_env import LiberoPlusNoise, make_liberoplus_env
@@ -72,7 +85,12 @@ def compare_task(
     task = next(t for t in liberoplus_tasks(entry["axis"], entry["suite"]) if t.name == entry["name"])
     a = entry["arrays"]
     env = make_liberoplus_env(
-        task, image_size=int(entry.get("camera_size", 128)), wait_steps=0, fast_render=fast_render, render=frames
+        task,
+        image_size=int(entry.get("camera_size", 128)),
+        wait_steps=0,
+        fast_render=fast_render,
+        render=frames,
+        assets_root=assets_root,
     )
     try:
         shift = LiberoPlusNoise(task.params["noise"], 1234) if task.axis == "noise" else None
@@ -121,6 +139,25 @@ def main() -> None:
         r = compare_task(entry, arrays, meta["wait_action"], fast_render=args.fast_render)
         tasks.append(r)
         print(json.dumps(r))
+    assets_fixture = Path(args.fixture) / "assets_upstream.json"
+    if assets_fixture.is_file():
+        from libero.libero import get_libero_path
+
+        spec = importlib.util.spec_from_file_location("fake_liberoplus_assets", FAKE_ASSETS)
+        fake = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(fake)
+        meta_a = json.loads(assets_fixture.read_text())
+        arrays_a = np.load(Path(args.fixture) / "assets_upstream.npz")
+        with tempfile.TemporaryDirectory(prefix="fake_liberoplus_") as tmp:
+            folder = fake.make_fake_assets(Path(tmp) / "assets", get_libero_path("assets"))
+            if fake.folder_digest(folder) != meta_a["fake_assets"]["digest"]:
+                raise SystemExit(f"{FAKE_ASSETS} wrote a folder other than the one {assets_fixture} was recorded from")
+            for entry in meta_a["tasks"]:
+                if entry.get("ok"):
+                    r = compare_task(entry, arrays_a, meta_a["wait_action"], fast_render=args.fast_render,
+                                     assets_root=folder)  # fmt: skip
+                    tasks.append(r)
+                    print(json.dumps(r))
     if args.json:
         Path(args.json).write_text(json.dumps({"noise": rows, "tasks": tasks}, indent=1))
 
