@@ -189,8 +189,31 @@ def control_runs() -> list[Run]:
     ]
 
 
+# The paper's matched View Dropout ablation (App., "View Swap versus matched View Dropout"; issue 27): the same
+# continuations as SFT->Swap and SFT->AT+Swap with the chosen view blacked out instead of swapped (mode "dropout",
+# the same 25 % of steps, the same view draw). Seeds 0 and 1 of SFT->Dropout (the first two, fixed before any of
+# them ran: the claim needs >= 2 seeds against each seed's own SFT), seed 0 of SFT->AT+Dropout (as SFT->AT+Swap).
+DROPOUT = _with(SWAP, mode="dropout")
+
+
+def dropout_runs() -> list[Run]:
+    return [
+        Run("sft_dropout", 0, swap=DROPOUT, init_from_sft=True),
+        Run("sft_dropout", 1, swap=DROPOUT, init_from_sft=True),
+        Run(
+            "sft_atdropout",
+            0,
+            at=_with(AT2, prob=0.75),
+            swap=_with(DROPOUT, exclusive_with_at=True),
+            init_from_sft=True,
+            attacked="both",
+        ),  # fmt: skip
+    ]
+
+
 def all_runs(seeds: int) -> list[Run]:
-    return first_runs(0) + control_runs() + [r for s in range(1, seeds) for r in first_runs(s)] + other_runs()
+    firsts = [r for s in range(1, seeds) for r in first_runs(s)]
+    return first_runs(0) + control_runs() + firsts + other_runs() + dropout_runs()
 
 
 # ------------------------------------------------------------------------------------------------ protocol
@@ -213,6 +236,7 @@ class Protocol:
     seeds: int = 3
     severity_override: dict[str, int] | None = None
     episodes_per_task: int | None = None  # demos per task (None: the preset's)
+    generate_workers: int | None = None  # demo generation processes (None: the preset's; 1: in this process)
 
     def __post_init__(self) -> None:
         if not 0 < self.sft_steps < self.steps:
@@ -254,6 +278,8 @@ def recipe_configs(run_: Run, p: Protocol, output_dir: Path | None = None) -> di
     g["data"]["seed"] = 0  # the same demos, split and data order for every run: seeds vary the initialisation
     if p.episodes_per_task is not None:
         g["data"]["episodes_per_task"] = p.episodes_per_task
+    if p.generate_workers is not None:
+        g["data"]["generate_workers"] = p.generate_workers
     g["rollout"]["enabled"] = False  # rolled out per checkpoint below, resumably
     g["probe"].update(enabled=True, at_start=True)
     g["at"], g["swap"] = dict(run_.at), dict(run_.swap)
@@ -553,6 +579,7 @@ def plan(p: Protocol, runs: Sequence[Run]) -> list[Job]:
     # the other runs as one group: every one's black-outs (collapse or not; Table 7's placement pair) before any of
     # their finals, which take ~4x as many episodes
     groups.append([r for r in other_runs() if r.key in keys])
+    groups.append([r for r in dropout_runs() if r.key in keys])  # added after v2's 16 runs had finished
     last, earlier = p.steps, [s for s in p.eval_steps if s != p.steps]
     jobs: list[Job] = []
     for group in groups:
@@ -985,8 +1012,8 @@ def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace
                     help=f"results folder (default {DEFAULT_OUT.relative_to(REPO)}: committed, checkpoints "
                          f"git-ignored; --quick: {QUICK_OUT.relative_to(REPO)})")  # fmt: skip
     ap.add_argument("--quick", action="store_true",
-                    help="every stage at toy size: 3 runs x 200 steps on 4 demos, 1 task x 1 init state, 40-step "
-                         "episodes, severities 1 and 3")  # fmt: skip
+                    help="every stage at toy size: 3 runs x 50 steps (SFT->X from step 25) on 4 demos, 1 task x 1 "
+                         "init state, 16-step episodes, severities 1 and 3")  # fmt: skip
     ap.add_argument("--steps", type=int, default=5000)
     ap.add_argument("--sft-steps", type=int, default=2000, help="SFT steps before the SFT->X continuations")
     ap.add_argument("--ckpt-every", type=int, default=1000)
@@ -1012,11 +1039,13 @@ def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace
         tasks=tuple(a.tasks), init_states=tuple(a.init_states), sweep_init_states=tuple(a.sweep_init_states),
         workers=a.workers, seeds=a.seeds, severity_override=a.severity,
     )  # fmt: skip
+    # --quick: one task, so its demos are generated in this process (a generation worker would run nothing in
+    # parallel, only import the simulator again, ~8 s in every training process)
     if a.quick:
         kw.update(
-            out=QUICK_OUT if a.out is None else a.out.with_name(a.out.name + "_quick"), steps=200, sft_steps=100, ckpt_every=100, eval_steps=(100, 200),
-            tasks=(0,), init_states=(30,), sweep_init_states=(30,), seen_init_states=(1,), severities=(1, 3), max_steps=40, seeds=1,
-            episodes_per_task=4,
+            out=QUICK_OUT if a.out is None else a.out.with_name(a.out.name + "_quick"), steps=50, sft_steps=25, ckpt_every=25, eval_steps=(25, 50),
+            tasks=(0,), init_states=(30,), sweep_init_states=(30,), seen_init_states=(1,), severities=(1, 3), max_steps=16, seeds=1,
+            episodes_per_task=4, generate_workers=1,
         )  # fmt: skip
     try:
         return Protocol(**kw), a

@@ -97,9 +97,12 @@ def test_plan_finishes_the_main_comparison_first(study, tmp_path):
     assert labels.index("sweep sft_s0 @5000 sweep") < labels.index("final sft_s0 @5000 final")
     assert labels.index("final sft_swap_s0 @5000 final") < labels.index("eval sft_s0 @4000 views")
     assert labels.index("eval sft_swap_s0 @4000 views") < labels.index("train sft_s1")
-    assert labels[-1] == "eval direct_at4_s0 @4000 views"
     # the other runs: every one's black-outs (the attack-placement pair's too) before any of their finals
     assert labels.index("eval direct_at4_s0 @5000 views") < labels.index("final sft_at_s0 @5000 final")
+    # the View Dropout ablation, added after v2's 16 runs had finished: last, its black-outs before its finals
+    assert labels.index("eval direct_at4_s0 @4000 views") < labels.index("train sft_dropout_s0")
+    assert labels.index("eval sft_atdropout_s0 @5000 views") < labels.index("final sft_dropout_s0 @5000 final")
+    assert labels[-1] == "eval sft_atdropout_s0 @4000 views"
     assert len(labels) == len(set(labels))
     # an SFT->X run alone still trains its parent first
     only = [j.label for j in study.plan(p, [r for r in study.all_runs(1) if r.key == "sft_swap_s0"])]
@@ -127,7 +130,9 @@ def test_a_training_is_paired_with_the_next_one_that_can_start(study, tmp_path):
         (tmp_path / key).mkdir()
         (tmp_path / key / "summary.json").write_text("{}")
     assert partner("train direct_at_s0") == "train sft_at_s0"  # sft_swap_s1's parent sft_s1 has no checkpoint
-    assert study.partner_for(jobs, at["train direct_at4_s0"], p) is None  # the last training: alone
+    assert partner("train direct_at4_s0") == "train sft_dropout_s0"
+    assert partner("train sft_dropout_s0") == "train sft_atdropout_s0"  # not sft_dropout_s1: the same reason
+    assert study.partner_for(jobs, at["train sft_atdropout_s0"], p) is None  # the last training: alone
     with pytest.raises(SystemExit, match="--train-one: 'sft_s9' is not a training run of this plan"):
         study.main(["--out", str(tmp_path), "--train-one", "sft_s9"])
 
@@ -142,6 +147,21 @@ def test_single_view_controls_black_out_one_view_on_every_training_step(study, t
         assert runs[key].attacked == f"none; {blacked} view black in training" and runs[key].parent is None
         (job,) = [j for j in study.plan(p, [runs[key]]) if j.kind == "eval"]  # its own input only
         assert job.conditions == (f"blackout_{blacked}",) and study.remaining(job, p) == (0, 40)
+
+
+def test_the_dropout_ablation_matches_swap_but_blacks_the_view_out(study, tmp_path):
+    p = study.Protocol(out=tmp_path)
+    runs = {r.key: r for r in study.all_runs(2)}
+    g = lambda key, group: study.recipe_configs(runs[key], p)[group]  # noqa: E731
+    for drop, swap in (("sft_dropout_s0", "sft_swap_s0"), ("sft_dropout_s1", "sft_swap_s1"),
+                       ("sft_atdropout_s0", "sft_atswap_s0")):  # fmt: skip
+        d, s = g(drop, "swap"), g(swap, "swap")
+        assert (d.mode, s.mode) == ("dropout", "swap")
+        assert (d.enabled, d.prob, d.views, d.sample_prob, d.exclusive_with_at) == (
+            s.enabled, s.prob, s.views, s.sample_prob, s.exclusive_with_at
+        )  # fmt: skip
+        assert g(drop, "at") == g(swap, "at") and runs[drop].parent == runs[swap].parent
+        assert runs[drop].attacked == runs[swap].attacked
 
 
 def _log(path: Path, rows: list[tuple[int, float | str, float | str]]) -> Path:
@@ -289,26 +309,30 @@ def test_unknown_run_key_is_refused(study, tmp_path):
 def test_quick_study_runs_every_stage(study, tmp_path, capsys):
     out = tmp_path / "study"
     kinds: list[str] = []
-    argv = ["--quick", "--out", str(out), "--only", "sft_s0", "direct_at_s0", "sft_swap_s0"]
+    # one rollout worker: each rollout here is 1-13 episodes of 16 steps, which cost less than building a worker's
+    # env (~3 s of CPU); a second worker builds a second env, and on 2 shared cores that took longer than it saved
+    argv = ["--quick", "--out", str(out), "--workers", "1", "--only", "sft_s0", "direct_at_s0", "sft_swap_s0"]
+    n, k = 50, 25  # the quick protocol: N steps, SFT->X runs from SFT step K
     assert study.main(argv, on_job=lambda j: kinds.append(j.kind)) == 0
     assert "[train] direct_at_s0: in a second process, beside sft_s0" in capsys.readouterr().out  # paired
     quick = tmp_path / "study_quick"
     assert {"train", "eval", "copy", "seen", "sweep", "final"} <= set(kinds)
     summary = json.loads((quick / "summary.json").read_text())
-    assert summary["protocol"]["steps"] == 200 and set(summary["severity"]) == set(study.SHIFT_AXES)
+    assert (summary["protocol"]["steps"], summary["protocol"]["sft_steps"]) == (n, k)
+    assert set(summary["severity"]) == set(study.SHIFT_AXES)
     for key in ("sft_s0", "direct_at_s0", "sft_swap_s0"):
-        views = (quick / key / "eval" / "step=200" / "views.jsonl").read_text().splitlines()
+        views = (quick / key / "eval" / f"step={n}" / "views.jsonl").read_text().splitlines()
         assert len(views) == len(study.CHECKPOINT_CONDITIONS)
-        final = [json.loads(r) for r in (quick / key / "eval" / "step=200" / "final.jsonl").read_text().splitlines()]
+        final = [json.loads(r) for r in (quick / key / "eval" / f"step={n}" / "final.jsonl").read_text().splitlines()]
         chosen = {a: summary["severity"][a]["severity"] for a in study.SHIFT_AXES}
         assert {r["condition"]: r["severity"] for r in final if r["condition"] in chosen} == chosen
         assert {r["condition"] for r in final} == {*study.FINAL_VIEW_CONDITIONS, *study.SHIFT_AXES}
-    assert (quick / "sft_swap_s0" / "eval" / "step=100" / "views.jsonl").read_bytes() == (
-        quick / "sft_s0" / "eval" / "step=100" / "views.jsonl"
+    assert (quick / "sft_swap_s0" / "eval" / f"step={k}" / "views.jsonl").read_bytes() == (
+        quick / "sft_s0" / "eval" / f"step={k}" / "views.jsonl"
     ).read_bytes()
     table = (quick / "report" / "table.md").read_text()
     assert "sft_swap_s0" in table and "Attack placement" in table and "global_step" not in table
-    assert summary["seen"]["sft_s0@200"]["n"] == 1
+    assert summary["seen"][f"sft_s0@{n}"]["n"] == 1
     # a rerun finds everything done: no job runs (copies and the sweep included), no training, no episode
     capsys.readouterr()
     kinds.clear()
@@ -321,7 +345,7 @@ def test_quick_study_runs_every_stage(study, tmp_path, capsys):
     # for value, so pairing changes nothing a run learns
     for ckpt in (quick / "direct_at_s0" / "checkpoints").glob("*.ckpt"):
         ckpt.unlink()
-    final_path = quick / "direct_at_s0" / "eval" / "step=200" / "final.jsonl"
+    final_path = quick / "direct_at_s0" / "eval" / f"step={n}" / "final.jsonl"
     lines = final_path.read_text().splitlines(keepends=True)
     final_path.write_text("".join(lines[:-1]))
     assert study.main(argv) == 0
@@ -330,7 +354,7 @@ def test_quick_study_runs_every_stage(study, tmp_path, capsys):
     # the same policy: the episode rolled out again ends as it did the first time (timings aside)
     outcome = lambda rows: sorted((r["condition"], r["init_state"], r["success"], r["steps"]) for r in rows)  # noqa: E731
     assert outcome(map(json.loads, final_path.read_text().splitlines())) == outcome(map(json.loads, lines))
-    assert (quick / "direct_at_s0" / "checkpoints" / "step000200.ckpt").is_file()
+    assert (quick / "direct_at_s0" / "checkpoints" / f"step{n:06d}.ckpt").is_file()
     assert not (quick / study.REBUILD_DIR / "direct_at_s0").exists()
 
 

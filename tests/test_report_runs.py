@@ -1,7 +1,8 @@
 """Acceptance of the recipes issue: `vrob-report` builds a paper-style table from two real short runs.
 
 Two runs of the recipe (SFT and Fast-AT) on a small drawn dataset with the small CNN backbone, each
-evaluated in real LIBERO rollouts (shortened episodes) under clean, two shift axes and both black-outs.
+evaluated in real LIBERO rollouts (task 0 of two suites, shortened episodes) under clean, two shift axes and both
+black-outs.
 """
 
 import csv
@@ -55,6 +56,7 @@ def _run(tmp_path, name: str, at: bool) -> dict:
         ProbeConfig(draws=1, per_draw=4, batch_size=4),
         RolloutConfig(
             enabled=True,
+            suites=["libero_spatial", "libero_object"],  # two: the report pools a cell over suites as the callback does
             tasks=[0],
             init_states=[0],
             conditions=CONDITIONS,

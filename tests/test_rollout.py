@@ -178,10 +178,11 @@ def test_hanging_worker_is_killed_after_the_timeout():
     specs = [EpisodeSpec(LINE, HANG_TASK, 0), *_line_specs(tasks=(0, 1), inits=(0,))]
     stats = RolloutStats()
     t0 = time.perf_counter()
-    results = _line_run(LinePolicy(), specs, worker_timeout_s=20.0, stats=stats)
+    # 8 s: a line worker is up and answering in ~1 s even with a cold forkserver (the hung one waits it out)
+    results = _line_run(LinePolicy(), specs, worker_timeout_s=8.0, stats=stats)
     assert time.perf_counter() - t0 < 300  # the hung step sleeps 600 s
     hung = results[0]
-    assert not hung.success and "timed out after 20 s during stepping" in hung.error, hung
+    assert not hung.success and "timed out after 8 s during stepping" in hung.error, hung
     assert all(r.success and r.error == "" for r in results[1:])
     assert stats.restarts == 1 and stats.retries == 0  # a hang is not retried
 
