@@ -194,6 +194,7 @@ def control_runs() -> list[Run]:
 # the same 25 % of steps, the same view draw). Seeds 0 and 1 of SFT->Dropout (the first two, fixed before any of
 # them ran: the claim needs >= 2 seeds against each seed's own SFT), seed 0 of SFT->AT+Dropout (as SFT->AT+Swap).
 DROPOUT = _with(SWAP, mode="dropout")
+MATCHED_SWAP = {"sft_dropout": "sft_swap", "sft_atdropout": "sft_atswap"}  # the Swap run each Dropout run matches
 
 
 def dropout_runs() -> list[Run]:
@@ -975,6 +976,18 @@ def report(p: Protocol, runs: Sequence[Run], progress: dict[str, Any] | None = N
                 views = {k: v for k, v in at_views.items() if seed_of[k] == seed}
                 sub = write_report(mine, p.out / "report" / f"seed{seed}", baseline=sft, at_views=views, plots=False)
                 summary["report"].update({f"seed{seed}/{k}": str(v) for k, v in sub.items()})
+        # The swap-vs-dropout table (the paper's appendix): each Dropout run against the Swap run it matches (same
+        # seed, same continuation, the view swapped instead of blacked out), paired by episode
+        by_name = {d.name: d for d in loaded}
+        for drop, swap in MATCHED_SWAP.items():
+            for seed in sorted({r.seed for r in runs if r.name == drop}):
+                d, s = by_name.get(f"{drop}_s{seed}"), by_name.get(f"{swap}_s{seed}")
+                if d is None or s is None:
+                    continue
+                folder = p.out / "report" / "swap_vs_dropout" / d.name
+                views = {k: at_views[k] for k in (s.name, d.name) if k in at_views}
+                sub = write_report([s, d], folder, baseline=s.name, at_views=views, plots=False)
+                summary["report"].update({f"swap_vs_dropout/{d.name}/{k}": str(v) for k, v in sub.items()})
     _write_json(p.out / "summary.json", summary)
     return summary
 
