@@ -22,6 +22,9 @@ import pytest
 
 from lightning_vrob.sim.liberoplus import liberoplus_root
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the shared bounds, as _toy is imported elsewhere
+from _upstream_bounds import INIT_MAX, assert_agrees_with_upstream  # noqa: E402
+
 _BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 _spec = importlib.util.spec_from_file_location("fake_liberoplus_assets", _BENCHMARKS / "fake_liberoplus_assets.py")
 assert _spec is not None and _spec.loader is not None
@@ -177,10 +180,7 @@ def test_variants_build_change_the_frame_not_the_physics(assets: Path, tmp_path:
     assert 0.3 < (np.abs(table - reference).sum(-1) > 30).mean() < 0.95  # the robot and objects are unchanged
 
 
-# The bounds of tests/test_liberoplus_upstream.py (measured there on the other axes; MSAA on as upstream renders):
-# the state after set_init_state equal, its frames within 16/255 (mean 0.25/255: two MuJoCo versions' rasterizers),
-# the frames after the 10 wait steps within a mean of 2/255 and that state within 1e-4.
-INIT_MAX, INIT_MEAN, STEP_MEAN, STATE_STEP10 = 16, 0.25, 2.0, 1e-4
+# The bounds of tests/test_liberoplus_upstream.py, in tests/_upstream_bounds.py.
 # Measured (MuJoCo 3.17 / robosuite 1.4.0 here, 3.3.7 / 1.4.1 upstream, EGL): state after set_init_state equal (0)
 # for both; agentview after it max 17 / mean 0.195 (light), max 16 / mean 0.021 (background); wrist max 2. The
 # light variant's 17 is one pixel, (61, 55) of the frame as returned, the pixel of largest difference in the
@@ -241,14 +241,7 @@ def test_fake_assets_are_the_folder_upstream_read(assets: Path, upstream: tuple[
 @needs_files
 @pytest.mark.parametrize("name", [LIGHT, BACKGROUND])
 def test_variant_equals_upstream(compared: dict[str, dict[str, Any]], name: str) -> None:
-    res = compared[name]
-    assert res["cam_pos"] == 0 and res["cam_quat"] < 1e-12, res
-    assert res["initial_joint"] == 0 and res["state_init"] == 0, res
-    for key in ("agentview_init", "wrist_init"):
-        assert res[key]["mean"] <= INIT_MEAN, (key, res[key])
-    for key in ("agentview_step10", "wrist_step10"):
-        assert res[key]["mean"] <= STEP_MEAN, (key, res[key])
-    assert res["state_step10"] <= STATE_STEP10, res
+    assert_agrees_with_upstream(compared[name], frame_max=False)  # the largest pixel: the test below
 
 
 @pytest.mark.sim
