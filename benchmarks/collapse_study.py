@@ -24,6 +24,9 @@ points):
   only_wrist   SFT, third view black on every step   only_third   SFT, wrist view black on every step
                (single-view controls, right after seed 0's first three: their last checkpoint under the matching
                black-out only, i.e. what one view alone can do for a policy trained to use it)
+  sft_dropout  SFT K -> View Dropout 25 % N-K        sft_atdropout  SFT K -> AT 75 % / Dropout 25 % (matched ablation)
+  sft_swap50   SFT K -> View Swap 50 % N-K           sft_swaplong   SFT K -> View Swap 25 % for 2 (N-K) (budget arms;
+               both seeds 0 and 1: rolled out at N too, and the long one at its own last step K + 2 (N-K))
 
 SFT->X runs start from the matching seed's SFT checkpoint at step K (weights; a fresh optimiser and schedule over
 N-K steps) and are reported in global steps (K + their own); their first checkpoint *is* the SFT checkpoint, so its
@@ -84,14 +87,25 @@ from lightning_vrob.metrics import POOLED, success_stats  # noqa: E402
 PRESET = REPO / "recipes" / "configs" / "cpu_policy.yaml"
 
 
-def study_preset(out: Path) -> dict[str, Any]:
-    """The preset as this study runs it: ``cpu_policy.yaml``, at the mesh detail the study started with.
+# The encoder a study's policies use (issue 27 item 4). "cnn": the preset's small CNN from scratch (v2). "mobilenet":
+# torchvision's ImageNet MobileNetV2 (lightning_vrob.backbones.mobilenet; its weights from `vrob-weights
+# --fetch-weights`), fine-tuned at 1e-4 (a pretrained encoder at the scratch CNN's 1e-3 would mostly be retrained;
+# the head keeps the preset's 1e-3), at the preset's 64 px: a training step costs 2.3x the CNN's there and 5x at
+# 96 px (benchmarks/train_step.py, batch 32, 1 thread). Fixed before any of its runs.
+ENCODERS: dict[str, dict[str, Any]] = {"cnn": {}, "mobilenet": {"backbone": "mobilenet", "lr_backbone": 1.0e-4}}
+MIN_SFT_CLEAN = 0.85  # a new encoder's SFT seed 0 must reach this held-out clean success before its other runs
+
+
+def study_preset(out: Path, encoder: str = "cnn") -> dict[str, Any]:
+    """The preset as this study runs it: ``cpu_policy.yaml`` with the encoder's model settings, at the mesh detail
+    the study started with.
 
     The render detail is part of a study's protocol (every run it compares trains and evaluates at one detail), so
     a study keeps the detail its records were made at when the preset's changes: a study recorded before the preset
     had ``data.mesh_detail`` (v2) ran at full detail and stays there; a new study takes the preset's.
     """
     cfg = yaml.safe_load(PRESET.read_text())
+    cfg.setdefault("model", {}).update(ENCODERS[encoder])
     path = out / "summary.json"
     recorded = json.loads(path.read_text()).get("protocol", {}).get("preset_config") if path.is_file() else None
     if recorded is not None:
@@ -104,7 +118,7 @@ def study_preset(out: Path) -> dict[str, Any]:
 
 
 def study_mesh_detail(out: Path) -> int | str:
-    """The render detail of the study's demos and rollouts."""
+    """The render detail of the study's demos and rollouts (the encoder does not change it)."""
     return study_preset(out).get("data", {}).get("mesh_detail", "full")
 
 
@@ -116,6 +130,7 @@ DEFAULT_S_PER_EPISODE = 4.5  # 2 workers, before this process has measured its o
 DEFAULT_S_PER_STEP = 0.08
 DEFAULT_OUT = REPO / "benchmarks" / "results" / "collapse_study"  # records committed, checkpoints git-ignored
 QUICK_OUT = REPO / "runs" / "study_quick"
+V3_OUT = REPO / "benchmarks" / "results" / "collapse_study_v3_mobilenet"  # --encoder mobilenet
 
 
 @dataclasses.dataclass(frozen=True)
@@ -129,6 +144,7 @@ class Run:
     init_from_sft: bool = False  # SFT K steps (the matching seed's sft run) -> this run for N - K steps
     attacked: str = "none"  # Table 7 tag
     control: str = ""  # a single-view control: the view it never sees (rolled out only with that view blacked out)
+    continuation: int = 1  # an SFT->X run trains this many times the protocol's N - K steps after SFT's K
 
     @property
     def key(self) -> str:
@@ -137,6 +153,16 @@ class Run:
     @property
     def parent(self) -> Run | None:
         return Run("sft", self.seed) if self.init_from_sft else None
+
+
+def last_step(run_: Run, p: Protocol) -> int:
+    """Global step of ``run_``'s last checkpoint: N, or K + c (N - K) for a continuation ``c`` times as long."""
+    return p.steps if run_.parent is None else p.sft_steps + run_.continuation * (p.steps - p.sft_steps)
+
+
+def eval_steps_of(run_: Run, p: Protocol) -> tuple[int, ...]:
+    """The checkpoints ``run_`` is rolled out at: the protocol's, and a longer run's own last one."""
+    return tuple(sorted({*p.eval_steps, last_step(run_, p)}))
 
 
 AT2 = (("enabled", True), ("eps", 2 / 255), ("norm", "linf"), ("ramp_steps", 250))
@@ -212,9 +238,46 @@ def dropout_runs() -> list[Run]:
     ]
 
 
+# Swap's budget (issue 27): is SFT->Swap's missing either-view fallback a matter of too few swapped steps? The same
+# continuation from the same seed's SFT at K with Swap on 50 % of steps (twice the swapped steps), and with Swap at
+# 25 % for a continuation twice as long (K + 2 (N - K): 8,000 global steps for v2; rolled out at the protocol's
+# checkpoints, N included, and at its own last one). Seeds 0 and 1 of each, fixed before any of them ran.
+MATCHED_BUDGET = {"sft_swap50": "sft_swap", "sft_swaplong": "sft_swap"}  # the Swap run each budget arm extends
+
+
+def budget_runs() -> list[Run]:
+    return [
+        *(Run("sft_swap50", s, swap=_with(SWAP, prob=0.5), init_from_sft=True) for s in (0, 1)),
+        *(Run("sft_swaplong", s, swap=SWAP, init_from_sft=True, continuation=2) for s in (0, 1)),
+    ]
+
+
 def all_runs(seeds: int) -> list[Run]:
     firsts = [r for s in range(1, seeds) for r in first_runs(s)]
-    return first_runs(0) + control_runs() + firsts + other_runs() + dropout_runs()
+    return first_runs(0) + control_runs() + firsts + other_runs() + dropout_runs() + budget_runs()
+
+
+def study_runs(p: Protocol) -> list[Run]:
+    """The runs of a study: v2's (the CNN) all of them; another encoder's its SFT, Direct AT and SFT->Swap per seed."""
+    return all_runs(p.seeds) if p.encoder == "cnn" else [r for s in range(p.seeds) for r in first_runs(s)]
+
+
+def encoder_gate(p: Protocol) -> str | None:
+    """Why a study on a new encoder stops before its other runs (None: go on, or not measured yet).
+
+    Issue 27: the encoder's SFT seed 0 must first reach MIN_SFT_CLEAN held-out clean success at N; below it, its
+    Direct AT and Swap runs would be read against a policy that does not solve the testbed."""
+    if p.encoder == "cnn":
+        return None
+    rows = [r for r in records(eval_file(p, Run("sft", 0), p.steps, "views")) if r["condition"] == "clean"]
+    n = len(p.tasks) * len(p.init_states)
+    if len(rows) < n:
+        return None
+    k = sum(bool(r["success"]) for r in rows)
+    if k / n >= MIN_SFT_CLEAN:
+        return None
+    return (f"--encoder {p.encoder}: SFT seed 0 reached {k}/{n} held-out clean success at step {p.steps}, below the "
+            f"{MIN_SFT_CLEAN:.0%} its other runs need; the study stops here (its records stay)")  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------------ protocol
@@ -238,8 +301,11 @@ class Protocol:
     severity_override: dict[str, int] | None = None
     episodes_per_task: int | None = None  # demos per task (None: the preset's)
     generate_workers: int | None = None  # demo generation processes (None: the preset's; 1: in this process)
+    encoder: str = "cnn"  # see ENCODERS
 
     def __post_init__(self) -> None:
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"--encoder: expected one of {sorted(ENCODERS)}, got {self.encoder!r}")
         if not 0 < self.sft_steps < self.steps:
             raise ValueError(f"--sft-steps: expected 0 < K < --steps={self.steps}, got {self.sft_steps}")
         bad = [s for s in self.eval_steps if s % self.ckpt_every or not self.sft_steps <= s <= self.steps]
@@ -255,7 +321,7 @@ class Protocol:
         d = dataclasses.asdict(self)
         d["out"] = str(self.out)
         d["preset"] = str(PRESET.relative_to(REPO))
-        d["preset_config"] = study_preset(self.out)  # results are tied to this exact configuration
+        d["preset_config"] = study_preset(self.out, self.encoder)  # results are tied to this exact configuration
         d["suite"] = SUITE
         d["episodes_per_condition"] = len(self.tasks) * len(self.init_states)
         d["checkpoint_conditions"] = list(CHECKPOINT_CONDITIONS)
@@ -269,10 +335,10 @@ def recipe_configs(run_: Run, p: Protocol, output_dir: Path | None = None) -> di
     ``output_dir``: where the run folder goes (default ``p.out``; a rebuild trains in a scratch folder)."""
     from lightning_vrob.recipe import RecipeConfig
 
-    cfg = study_preset(p.out)
+    cfg = study_preset(p.out, p.encoder)
     g = {k: dict(cfg.get(k, {})) for k in ("data", "model", "train", "probe", "rollout")}
     g["train"].update(
-        max_steps=p.steps, val_every_n_steps=p.ckpt_every, checkpoint_every_n_steps=p.ckpt_every, seed=run_.seed,
+        max_steps=last_step(run_, p), val_every_n_steps=p.ckpt_every, checkpoint_every_n_steps=p.ckpt_every, seed=run_.seed,
         output_dir=str(output_dir or p.out), run_name=run_.key, ckpt_path="last",
     )  # fmt: skip
     g["data"]["tasks"] = list(p.tasks)  # the study's tasks are trained and evaluated
@@ -285,7 +351,9 @@ def recipe_configs(run_: Run, p: Protocol, output_dir: Path | None = None) -> di
     g["probe"].update(enabled=True, at_start=True)
     g["at"], g["swap"] = dict(run_.at), dict(run_.swap)
     if run_.parent is not None:
-        g["train"].update(init_from=str(checkpoint(run_.parent, p, p.sft_steps)), max_steps=p.steps - p.sft_steps)
+        g["train"].update(
+            init_from=str(checkpoint(run_.parent, p, p.sft_steps)), max_steps=last_step(run_, p) - p.sft_steps
+        )
     group_classes = typing.get_type_hints(RecipeConfig)  # data -> DataConfig, ... (the recipe's own groups)
     return {k: cls(**g.get(k, {})) for k, cls in group_classes.items()}
 
@@ -357,7 +425,7 @@ def check_data(p: Protocol) -> dict[str, str]:
     """Fingerprint the demos; record it on the study's first training, refuse a training on other demos."""
     if p.out in _DATA_CHECKED:
         return _DATA_CHECKED[p.out]
-    episodes = p.episodes_per_task or study_preset(p.out)["data"].get("episodes_per_task")
+    episodes = p.episodes_per_task or study_preset(p.out, p.encoder)["data"].get("episodes_per_task")
     got = fingerprint(demo_paths(p), episodes)
     path = p.out / "data.json"
     if path.is_file():
@@ -504,14 +572,18 @@ def pending_checkpoints(jobs: Sequence[Job], p: Protocol) -> dict[tuple[str, int
     return need
 
 
-def sync_stash(jobs: Sequence[Job], p: Protocol) -> list[Path]:
-    """Stash every pending checkpoint that exists here and drop the stashed ones nothing needs; returns the stash."""
+def sync_stash(jobs: Sequence[Job], p: Protocol, all_jobs: Sequence[Job] | None = None) -> list[Path]:
+    """Stash every pending checkpoint that exists here and drop the stashed ones nothing needs; returns the stash.
+
+    ``all_jobs``: the whole study's plan when ``jobs`` is a part of it (``--only``): a stash file the rest of the
+    study still needs is kept, not deleted because this part does not need it."""
     need = pending_checkpoints(jobs, p)
     for (_, step), owner in need.items():
         src, dst = checkpoint(owner, p, step), stash_file(p, owner, step)
         if src.is_file() and not dst.is_file():
             write_stash(src, dst)
-    keep = {stash_file(p, owner, step) for (_, step), owner in need.items()}
+    kept = need if all_jobs is None else {**pending_checkpoints(all_jobs, p), **need}
+    keep = {stash_file(p, owner, step) for (_, step), owner in kept.items()}
     for f in sorted((p.out / STASH_DIR).glob("*/step=*")):  # what nothing needs (or an older format)
         if f not in keep:
             f.unlink()
@@ -581,24 +653,24 @@ def plan(p: Protocol, runs: Sequence[Run]) -> list[Job]:
     # their finals, which take ~4x as many episodes
     groups.append([r for r in other_runs() if r.key in keys])
     groups.append([r for r in dropout_runs() if r.key in keys])  # added after v2's 16 runs had finished
-    last, earlier = p.steps, [s for s in p.eval_steps if s != p.steps]
+    groups.append([r for r in budget_runs() if r.key in keys])  # added after the Dropout runs
     jobs: list[Job] = []
     for group in groups:
         for r in group:
             if r.parent is not None and r.parent.key not in {j.run.key for j in jobs if j.kind == "train"}:
                 jobs.append(Job("train", r.parent))
             conditions = (f"blackout_{r.control}",) if r.control else CHECKPOINT_CONDITIONS
-            jobs += [Job("train", r), Job("eval", r, last, "views", conditions)]
+            jobs += [Job("train", r), Job("eval", r, last_step(r, p), "views", conditions)]
             if r.name == "sft":  # training-init success: cheap (the policy mostly succeeds there), so early
-                jobs.append(Job("seen", r, last, "seen", ("clean",)))
+                jobs.append(Job("seen", r, p.steps, "seen", ("clean",)))
         group = [r for r in group if not r.control]  # a control: its last checkpoint, its own input only
         # the finals (gray/blur/shift axes) test the paper's claims; earlier checkpoints only add curve points
         for r in group:
             if not any(j.kind == "sweep" for j in jobs):  # the final shift axes need the SFT sweep's severities
-                jobs += [Job("train", Run("sft", 0)), Job("sweep", Run("sft", 0), last, "sweep", SHIFT_AXES)]
-            jobs.append(Job("final", r, last, "final", (*FINAL_VIEW_CONDITIONS, *SHIFT_AXES)))
+                jobs += [Job("train", Run("sft", 0)), Job("sweep", Run("sft", 0), p.steps, "sweep", SHIFT_AXES)]
+            jobs.append(Job("final", r, last_step(r, p), "final", (*FINAL_VIEW_CONDITIONS, *SHIFT_AXES)))
         for r in group:
-            for s in earlier:
+            for s in eval_steps_of(r, p)[:-1]:
                 shared = r.parent is not None and s == p.sft_steps
                 jobs.append(Job("copy" if shared else "eval", r, s, "views", CHECKPOINT_CONDITIONS))
     seen: set[tuple[str, str, int, str]] = set()
@@ -881,7 +953,7 @@ def remaining(job: Job, p: Protocol) -> tuple[int, int]:
     if job.kind == "train":
         if trained(job.run, p):
             return 0, 0
-        steps = p.steps - offset(job.run, p)
+        steps = last_step(job.run, p) - offset(job.run, p)
         ckpts = sorted((p.out / job.run.key / "checkpoints").glob("step*.ckpt"))
         done = int(ckpts[-1].stem[4:]) if ckpts else 0
         return max(steps - done, 0), 0
@@ -918,7 +990,7 @@ def rebuilds_needed(jobs: Sequence[Job], p: Protocol) -> list[Run]:
 
 
 def estimate(jobs: Sequence[Job], p: Protocol, clock: Clock) -> tuple[float, int, int]:
-    steps = sum(p.steps - offset(r, p) for r in rebuilds_needed(jobs, p))
+    steps = sum(last_step(r, p) - offset(r, p) for r in rebuilds_needed(jobs, p))
     episodes = 0
     for j in jobs:
         s, e = remaining(j, p)
@@ -978,16 +1050,19 @@ def report(p: Protocol, runs: Sequence[Run], progress: dict[str, Any] | None = N
                 summary["report"].update({f"seed{seed}/{k}": str(v) for k, v in sub.items()})
         # The swap-vs-dropout table (the paper's appendix): each Dropout run against the Swap run it matches (same
         # seed, same continuation, the view swapped instead of blacked out), paired by episode
+        # and the budget table: each budget arm against the SFT->Swap run of its seed (same start, 25 % for N - K)
         by_name = {d.name: d for d in loaded}
-        for drop, swap in MATCHED_SWAP.items():
-            for seed in sorted({r.seed for r in runs if r.name == drop}):
-                d, s = by_name.get(f"{drop}_s{seed}"), by_name.get(f"{swap}_s{seed}")
-                if d is None or s is None:
-                    continue
-                folder = p.out / "report" / "swap_vs_dropout" / d.name
-                views = {k: at_views[k] for k in (s.name, d.name) if k in at_views}
-                sub = write_report([s, d], folder, baseline=s.name, at_views=views, plots=False)
-                summary["report"].update({f"swap_vs_dropout/{d.name}/{k}": str(v) for k, v in sub.items()})
+        for table, matched in (("swap_vs_dropout", MATCHED_SWAP), ("swap_budget", MATCHED_BUDGET)):
+            for arm, swap in matched.items():
+                for seed in sorted({r.seed for r in runs if r.name == arm}):
+                    d, s = by_name.get(f"{arm}_s{seed}"), by_name.get(f"{swap}_s{seed}")
+                    if d is None or s is None:
+                        continue
+                    views = {k: at_views[k] for k in (s.name, d.name) if k in at_views}
+                    sub = write_report(
+                        [s, d], p.out / "report" / table / d.name, baseline=s.name, at_views=views, plots=False
+                    )
+                    summary["report"].update({f"{table}/{d.name}/{k}": str(v) for k, v in sub.items()})
     _write_json(p.out / "summary.json", summary)
     return summary
 
@@ -1005,7 +1080,7 @@ def check_same_preset(p: Protocol) -> None:
     if not path.is_file():
         return
     recorded = json.loads(path.read_text()).get("protocol", {}).get("preset_config")
-    current = study_preset(p.out)
+    current = study_preset(p.out, p.encoder)
     if recorded is not None and recorded != current:
         changed = sorted(
             f"{g}.{k}" for g in set(recorded) | set(current)
@@ -1031,7 +1106,13 @@ def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace
     ap.add_argument("--sft-steps", type=int, default=2000, help="SFT steps before the SFT->X continuations")
     ap.add_argument("--ckpt-every", type=int, default=1000)
     ap.add_argument("--eval-steps", type=int, nargs="+", default=[2000, 4000, 5000])
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument(
+        "--seeds", type=int, default=None, help="seeds of the main comparison (default 3; 2 for a new --encoder)"
+    )
+    ap.add_argument("--encoder", choices=sorted(ENCODERS), default="cnn",
+                    help="the policies' encoder: cnn (v2, every run) or mobilenet (a v3 study of its own at the preset's "
+                         f"render detail: SFT, Direct AT, SFT->Swap per seed, v2's frozen severities, default --out "
+                         f"{V3_OUT.relative_to(REPO)}; its SFT seed 0 must first reach {MIN_SFT_CLEAN:.0%} clean)")  # fmt: skip
     ap.add_argument("--tasks", type=int, nargs="+", default=[0, 1, 2, 3])
     ap.add_argument("--init-states", type=int, nargs="+", default=list(range(30, 40)))
     ap.add_argument("--sweep-init-states", type=int, nargs="+", default=list(range(30, 35)))
@@ -1047,10 +1128,14 @@ def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace
                          "second process; each trains single-threaded either way). Default: 2 with >= 2 cores")  # fmt: skip
     ap.add_argument("--train-one", metavar="RUN", default=None, help=argparse.SUPPRESS)  # the second process
     a = ap.parse_args(argv)
+    new_encoder = a.encoder != "cnn"
+    if new_encoder and a.severity is None and (DEFAULT_OUT / "severity.json").is_file():  # v2's frozen choice
+        a.severity = {ax: c["severity"] for ax, c in json.loads((DEFAULT_OUT / "severity.json").read_text()).items()}
     kw: dict[str, Any] = dict(
-        out=a.out if a.out is not None else DEFAULT_OUT, steps=a.steps, sft_steps=a.sft_steps, ckpt_every=a.ckpt_every, eval_steps=tuple(a.eval_steps),
+        out=a.out if a.out is not None else V3_OUT if new_encoder else DEFAULT_OUT, steps=a.steps, sft_steps=a.sft_steps, ckpt_every=a.ckpt_every, eval_steps=tuple(a.eval_steps),
         tasks=tuple(a.tasks), init_states=tuple(a.init_states), sweep_init_states=tuple(a.sweep_init_states),
-        workers=a.workers, seeds=a.seeds, severity_override=a.severity,
+        workers=a.workers, seeds=a.seeds if a.seeds is not None else 2 if new_encoder else 3,
+        severity_override=a.severity, encoder=a.encoder,
     )  # fmt: skip
     # --quick: one task, so its demos are generated in this process (a generation worker would run nothing in
     # parallel, only import the simulator again, ~8 s in every training process)
@@ -1070,7 +1155,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace
 def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     p, a = parse_args(argv)
-    runs = all_runs(p.seeds)
+    runs = study_runs(p)
     if a.quick:
         runs = [r for r in runs if r.name in ("sft", "direct_at", "sft_swap")]
     if a.only:
@@ -1089,7 +1174,7 @@ def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | N
           f"{clock.s_per_step:.3f} s/step and {clock.s_per_episode:.1f} s/episode", flush=True)  # fmt: skip
     if a.plan:
         for r in rebuilds_needed(jobs, p):
-            print(f"  rebuild {r.key:<36} left: {p.steps - offset(r, p)} steps (its checkpoints are missing)")
+            print(f"  rebuild {r.key:<36} left: {last_step(r, p) - offset(r, p)} steps (its checkpoints are missing)")
         for j in jobs:
             s, e = remaining(j, p)
             print(f"  {j.label:<44} left: {s} steps, {e} episodes")
@@ -1103,13 +1188,18 @@ def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | N
             raise SystemExit(f"--train-one: {a.train_one!r} is not a training run of this plan")
         execute(one, p, Clock())
         return 0
-    sync_stash(jobs, p)  # what an interrupted process left unstashed
+    whole = plan(p, study_runs(p)) if a.only else None  # --only: the stash the other runs need stays
+    sync_stash(jobs, p, whole)  # what an interrupted process left unstashed
     t_start, worked = time.perf_counter(), 0
     for i, job in enumerate(jobs):
         # A done job is skipped, a copy or the finished sweep too: each job run ends with a full report (~1.5 min),
         # so re-running the no-op ones cost every resume ~10 min before its first rollout
         if is_done(job, p):
             continue
+        stop = encoder_gate(p) if job.run.key != "sft_s0" else None
+        if stop:
+            print(f"[gate] {stop}", flush=True)
+            break
         partner = partner_for(jobs, i, p) if job.kind == "train" and a.parallel_train > 1 else None
         if partner is not None:
             train_pair(job, partner, p, clock, argv)
@@ -1124,7 +1214,7 @@ def main(argv: Sequence[str] | None = None, *, on_job: Callable[[Job], None] | N
         progress = {"last_job": job.label, "jobs_done": done, "jobs": len(jobs), "elapsed_s": round(elapsed),
                     "left_s_estimate": round(left), "s_per_step": clock.s_per_step,
                     "s_per_episode": clock.s_per_episode, "clock": clock.state()}  # fmt: skip
-        sync_stash(jobs, p)
+        sync_stash(jobs, p, whole)
         report(p, runs, progress)
         print(f"[progress] {done}/{len(jobs)} jobs done ({job.label}); {elapsed / 60:.1f} min elapsed, ~{left / 60:.0f} min "
               f"left", flush=True)  # fmt: skip

@@ -2,8 +2,8 @@
 
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/substitution_v2.py --ckpt-dir <dir with <run>.pt>
 
-For each checkpoint (``<run>.pt`` in ``--ckpt-dir``: the v2 study's step-5,000 checkpoints, recovered from git
-history as docs/results.md section 4 says) it runs the study's 40 held-out episodes (libero_spatial tasks 0-3, init
+For each checkpoint (``<run>.pt`` in ``--ckpt-dir``: the v2 study's last checkpoints, step 5,000 (8,000 for the long
+Swap arm), recovered from git history as docs/results.md section 4 says) it runs the study's 40 held-out episodes (libero_spatial tasks 0-3, init
 states 30-39, the study's seeds, 128 px, full mesh detail as v2) under ``swap_third`` and ``swap_wrist``: the view
 replaced at every policy call by the same camera's frame of another task's demo at the matching step
 (:class:`lightning_vrob.sim.rollout.SubstitutionBank`). The bank: two expert demos per task (init states 0 and 1,
@@ -40,10 +40,16 @@ def bank_demos(out: Path, workers: int) -> Path:
     return d
 
 
+def last_step(run: str) -> int:
+    """The run's last evaluated checkpoint in the study (5,000; 8,000 for a continuation twice as long)."""
+    steps = [int(d.name[5:]) for d in (STUDY / run / "eval").glob("step=*") if (d / "views.jsonl").is_file()]
+    return max(steps, default=5000)
+
+
 def v2_records(run: str) -> list[dict[str, Any]]:
     from lightning_vrob._jsonio import read_jsonl
 
-    folder = STUDY / run / "eval" / "step=5000"
+    folder = STUDY / run / "eval" / f"step={last_step(run)}"
     return [r for f in ("views.jsonl", "final.jsonl") if (folder / f).is_file() for r in read_jsonl(folder / f).rows]
 
 
@@ -59,9 +65,13 @@ def last_probe(run: str) -> dict[str, float]:
 
 
 def table(runs: list[str], out: Path) -> dict[str, Any]:
+    """The table and summary of every run with substitution records in ``out``: those already there first (in their
+    order), then ``runs``."""
     from lightning_vrob._jsonio import read_jsonl
     from lightning_vrob.metrics import mcnemar_exact, regime, wilson_interval
 
+    before = list(json.loads((out / "summary.json").read_text())) if (out / "summary.json").is_file() else []
+    runs = [r for r in dict.fromkeys([*before, *runs]) if (out / r / "episodes.jsonl").is_file()]
     summary: dict[str, Any] = {}
     lines = [
         "| run | clean | blackout third / wrist | gray third / wrist | swap third / wrist | regime: black / gray / swap |",
@@ -92,7 +102,8 @@ def table(runs: list[str], out: Path) -> dict[str, Any]:
                 keys = sorted(set(a) & set(b))
                 if keys:  # b10: episodes solved under substitution and lost under the other removal
                     tests[f"swap_{view} vs {other}_{view}"] = mcnemar_exact([a[x] for x in keys], [b[x] for x in keys])
-        summary[run] = {"cells": cells, "regimes": regimes, "mcnemar": tests, "probe": last_probe(run)}
+        summary[run] = {"step": last_step(run), "cells": cells, "regimes": regimes, "mcnemar": tests,
+                        "probe": last_probe(run)}  # fmt: skip
 
         def f(c: str, cells: dict[str, Any] = cells) -> str:
             x = cells[c]

@@ -102,7 +102,10 @@ def test_plan_finishes_the_main_comparison_first(study, tmp_path):
     # the View Dropout ablation, added after v2's 16 runs had finished: last, its black-outs before its finals
     assert labels.index("eval direct_at4_s0 @4000 views") < labels.index("train sft_dropout_s0")
     assert labels.index("eval sft_atdropout_s0 @5000 views") < labels.index("final sft_dropout_s0 @5000 final")
-    assert labels[-1] == "eval sft_atdropout_s0 @4000 views"
+    # the budget arms, added after the Dropout runs: after them, every one's black-outs before any of their finals
+    assert labels.index("eval sft_atdropout_s0 @4000 views") < labels.index("train sft_swap50_s0")
+    assert labels.index("eval sft_swaplong_s1 @8000 views") < labels.index("final sft_swap50_s0 @5000 final")
+    assert labels[-1] == "eval sft_swaplong_s1 @5000 views"
     assert len(labels) == len(set(labels))
     # an SFT->X run alone still trains its parent first
     only = [j.label for j in study.plan(p, [r for r in study.all_runs(1) if r.key == "sft_swap_s0"])]
@@ -132,7 +135,9 @@ def test_a_training_is_paired_with_the_next_one_that_can_start(study, tmp_path):
     assert partner("train direct_at_s0") == "train sft_at_s0"  # sft_swap_s1's parent sft_s1 has no checkpoint
     assert partner("train direct_at4_s0") == "train sft_dropout_s0"
     assert partner("train sft_dropout_s0") == "train sft_atdropout_s0"  # not sft_dropout_s1: the same reason
-    assert study.partner_for(jobs, at["train sft_atdropout_s0"], p) is None  # the last training: alone
+    assert partner("train sft_atdropout_s0") == "train sft_swap50_s0"
+    assert partner("train sft_swap50_s0") == "train sft_swaplong_s0"  # the seed-1 arms: sft_s1 has no checkpoint
+    assert study.partner_for(jobs, at["train sft_swaplong_s1"], p) is None  # the last training: alone
     with pytest.raises(SystemExit, match="--train-one: 'sft_s9' is not a training run of this plan"):
         study.main(["--out", str(tmp_path), "--train-one", "sft_s9"])
 
@@ -162,6 +167,81 @@ def test_the_dropout_ablation_matches_swap_but_blacks_the_view_out(study, tmp_pa
         )  # fmt: skip
         assert g(drop, "at") == g(swap, "at") and runs[drop].parent == runs[swap].parent
         assert runs[drop].attacked == runs[swap].attacked
+
+
+def test_the_budget_arms_double_swap_or_its_continuation_from_the_same_sft(study, tmp_path):
+    p = study.Protocol(out=tmp_path)
+    runs = {r.key: r for r in study.all_runs(2)}
+    g = lambda key, group: study.recipe_configs(runs[key], p)[group]  # noqa: E731
+    for seed in (0, 1):
+        base, half, long = (f"{n}_s{seed}" for n in ("sft_swap", "sft_swap50", "sft_swaplong"))
+        assert runs[half].parent == runs[long].parent == runs[base].parent == study.Run("sft", seed)
+        assert (g(half, "swap").prob, g(long, "swap").prob, g(base, "swap").prob) == (0.5, 0.25, 0.25)
+        assert g(half, "swap").mode == g(long, "swap").mode == "swap"
+        # own steps after SFT's K = 2000: N - K = 3000, twice that for the long one
+        steps = [g(k, "train").max_steps for k in (base, half, long)]
+        assert steps == [3000, 3000, 6000]
+        assert g(long, "train").init_from == g(base, "train").init_from
+    jobs = study.plan(p, [runs["sft_s0"], runs["sft_swaplong_s0"]])
+    mine = [(j.kind, j.step, j.part) for j in jobs if j.run.key == "sft_swaplong_s0"]
+    # its last checkpoint gets the views and the finals; the protocol's N = 5000 is an earlier curve point
+    assert mine == [("train", 0, ""), ("eval", 8000, "views"), ("final", 8000, "final"), ("copy", 2000, "views"),
+                    ("eval", 4000, "views"), ("eval", 5000, "views")]  # fmt: skip
+    train = next(j for j in jobs if j.kind == "train" and j.run.key == "sft_swaplong_s0")
+    assert study.remaining(train, p) == (6000, 0)
+    assert study.checkpoint(runs["sft_swaplong_s0"], p, 8000).name == "step006000.ckpt"
+
+
+def test_a_partial_plan_keeps_the_stash_the_rest_of_the_study_needs(study, tmp_path):
+    p = study.Protocol(out=tmp_path)
+    sft0, sft1 = study.Run("sft", 0), study.Run("sft", 1)
+    for r in (sft0, sft1):
+        (tmp_path / r.key).mkdir()
+        (tmp_path / r.key / "summary.json").write_text("{}")  # trained, checkpoints only in the stash
+    kept = study.stash_file(p, sft1, p.steps)
+    kept.parent.mkdir(parents=True)
+    kept.write_bytes(b"weights")
+    part = [study.Job("eval", sft0, p.steps, "views", ("clean",))]
+    whole = part + [study.Job("eval", sft1, p.steps, "views", ("clean",))]
+    assert study.sync_stash(part, p, whole) == [kept] and kept.is_file()  # another run's episodes still need it
+    study.sync_stash(part, p)  # without the whole plan: only what this part needs stays
+    assert not kept.exists()
+
+
+def test_a_new_encoder_is_a_study_of_its_own_gated_on_its_sft(study, tmp_path):
+    p, _ = study.parse_args(["--encoder", "mobilenet", "--out", str(tmp_path)])
+    assert (p.encoder, p.seeds) == ("mobilenet", 2)
+    assert p.severity_override == {
+        a: c["severity"] for a, c in json.loads((study.DEFAULT_OUT / "severity.json").read_text()).items()
+    }
+    model = study.recipe_configs(study.Run("sft", 0), p)["model"]
+    assert (model.backbone, model.lr_backbone, model.lr_head) == ("mobilenet", 1e-4, 1e-3)
+    assert p.describe()["preset_config"]["data"]["mesh_detail"] == 1000  # a new study: the preset's detail
+    assert [r.key for r in study.study_runs(p)] == [
+        f"{n}_s{s}" for s in (0, 1) for n in ("sft", "direct_at", "sft_swap")
+    ]
+    assert (
+        study.parse_args([])[0].out == study.DEFAULT_OUT
+        and study.parse_args(["--encoder", "mobilenet"])[0].out == study.V3_OUT
+    )
+    with pytest.raises(ValueError, match="--encoder: expected one of"):
+        study.Protocol(out=tmp_path, encoder="resnet")
+    # the gate: nothing until SFT seed 0's 40 clean episodes at N are in; then below 85 % stops the study
+    assert study.encoder_gate(p) is None
+    path = study.eval_file(p, study.Run("sft", 0), p.steps, "views")
+    path.parent.mkdir(parents=True)
+    specs = study.episode_specs(p, ["clean"], p.init_states, None)
+
+    def write(k: int) -> None:
+        rows = [{"suite": x.suite, "task_id": x.task_id, "init_state": x.init_state, "condition": "clean", "seed": x.seed,
+                 "severity": None, "success": i < k, "steps": 5, "wall_s": 1.0, "error": ""} for i, x in enumerate(specs)]  # fmt: skip
+        path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+    write(33)
+    assert "reached 33/40 held-out clean success at step 5000, below the 85%" in study.encoder_gate(p)
+    write(34)
+    assert study.encoder_gate(p) is None
+    assert study.encoder_gate(study.Protocol(out=tmp_path)) is None  # v2's CNN: no gate
 
 
 def _log(path: Path, rows: list[tuple[int, float | str, float | str]]) -> Path:
