@@ -9,9 +9,10 @@ replaced at every policy call by the same camera's frame of another task's demo 
 (:class:`lightning_vrob.sim.rollout.SubstitutionBank`). The bank: two expert demos per task (init states 0 and 1,
 generated here at v2's detail with the study's generator settings, i.e. two of the demos v2 trained on), seed 0.
 
-Each episode's record is appended to ``<out>/<run>/episodes.jsonl`` (resumable). ``<out>/summary.json`` and
-``<out>/table.md`` put them beside v2's own records of the same episodes (clean, black-out and mean-gray of each
-view, ``benchmarks/results/collapse_study/<run>/eval/step=5000``): k/n with Wilson intervals, the regime under each
+Each episode's record is appended to ``benchmarks/results/collapse_study/<run>/eval/step=<S>/substitution.jsonl``
+(resumable), beside v2's own records of the same checkpoint (clean, black-out and mean-gray of each view), so the
+study's report has the condition too; ``<out>/summary.json`` and ``<out>/table.md`` (default ``<out>``:
+``benchmarks/results/substitution_v2``) put them side by side: k/n with Wilson intervals, the regime under each
 removal kind, and exact McNemar p-values of substitution against black-out and gray, paired by episode.
 """
 
@@ -46,6 +47,13 @@ def last_step(run: str) -> int:
     return max(steps, default=5000)
 
 
+def records_file(run: str) -> Path:
+    """Where a run's substitution episodes go: beside the study's own records of the same checkpoint, so the study's
+    report (``collapse_study.py --report``) reads them with the rest (Table 3's swap columns, the regime under
+    substitution)."""
+    return STUDY / run / "eval" / f"step={last_step(run)}" / "substitution.jsonl"
+
+
 def v2_records(run: str) -> list[dict[str, Any]]:
     from lightning_vrob._jsonio import read_jsonl
 
@@ -71,14 +79,14 @@ def table(runs: list[str], out: Path) -> dict[str, Any]:
     from lightning_vrob.metrics import mcnemar_exact, regime, wilson_interval
 
     before = list(json.loads((out / "summary.json").read_text())) if (out / "summary.json").is_file() else []
-    runs = [r for r in dict.fromkeys([*before, *runs]) if (out / r / "episodes.jsonl").is_file()]
+    runs = [r for r in dict.fromkeys([*before, *runs]) if records_file(r).is_file()]
     summary: dict[str, Any] = {}
     lines = [
         "| run | clean | blackout third / wrist | gray third / wrist | swap third / wrist | regime: black / gray / swap |",
         "|---|---|---|---|---|---|",
     ]
     for run in runs:
-        recs = v2_records(run) + read_jsonl(out / run / "episodes.jsonl").rows
+        recs = v2_records(run) + read_jsonl(records_file(run)).rows
         by: dict[str, dict[tuple[int, int], bool]] = {}
         for r in recs:
             if r.get("error") or r["init_state"] not in INITS:
@@ -148,8 +156,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     specs = build_episode_plan([SUITE], list(TASKS), list(INITS), ["swap_third", "swap_wrist"], seed=0)
     for run in a.runs:
         policy = MultiViewVLAModule.load_from_checkpoint(str(a.ckpt_dir / f"{run}.pt"), map_location="cpu").eval()
-        (a.out / run).mkdir(exist_ok=True)
-        run_episodes(policy, specs, num_workers=a.workers, results_path=a.out / run / "episodes.jsonl",
+        run_episodes(policy, specs, num_workers=a.workers, results_path=records_file(run),
                      image_size=128, retry_errors=True, substitution_bank=bank, show_progress=True)  # fmt: skip
     return table(a.runs, a.out)
 
