@@ -274,10 +274,10 @@ def encoder_gate(p: Protocol) -> str | None:
     if len(rows) < n:
         return None
     k = sum(bool(r["success"]) for r in rows)
-    if k / n >= MIN_SFT_CLEAN:
+    if k / n >= p.min_sft_clean:
         return None
     return (f"--encoder {p.encoder}: SFT seed 0 reached {k}/{n} held-out clean success at step {p.steps}, below the "
-            f"{MIN_SFT_CLEAN:.0%} its other runs need; the study stops here (its records stay)")  # fmt: skip
+            f"{p.min_sft_clean:.0%} its other runs need; the study stops here (its records stay)")  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------------ protocol
@@ -302,6 +302,7 @@ class Protocol:
     episodes_per_task: int | None = None  # demos per task (None: the preset's)
     generate_workers: int | None = None  # demo generation processes (None: the preset's; 1: in this process)
     encoder: str = "cnn"  # see ENCODERS
+    min_sft_clean: float = MIN_SFT_CLEAN  # a new encoder's gate (--quick: 0, toy sizes solve nothing)
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -1143,7 +1144,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace
         kw.update(
             out=QUICK_OUT if a.out is None else a.out.with_name(a.out.name + "_quick"), steps=50, sft_steps=25, ckpt_every=25, eval_steps=(25, 50),
             tasks=(0,), init_states=(30,), sweep_init_states=(30,), seen_init_states=(1,), severities=(1, 3), max_steps=16, seeds=1,
-            episodes_per_task=4, generate_workers=1,
+            episodes_per_task=4, generate_workers=1, min_sft_clean=0.0,
         )  # fmt: skip
     try:
         return Protocol(**kw), a

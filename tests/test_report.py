@@ -648,12 +648,13 @@ def test_probe_against_graded_reliance(study: list, tmp_path: Path) -> None:
     )
 
     assert GRADED_RELIANCE["reliance_blur_8"] == ("blur_wrist_8", "blur_third_8")
+    assert GRADED_RELIANCE["reliance_swap"] == ("swap_wrist", "swap_third")
     pts = probe_rollout_points(study, resamples=200).set_index(["run", "step"])
     # gray and blur 6 at step 300 only: (S(x_wrist) - S(x_third)) / S(clean)
     assert pts.loc[("sft", 300), "reliance_gray"] == pytest.approx((9 - 12) / 16)
     assert pts.loc[("direct_at", 300), "reliance_blur_6"] == pytest.approx((10 - 18) / 18)
     assert pts[["reliance_gray", "reliance_blur_6"]].notna().sum().tolist() == [2, 2]
-    assert pts["reliance_blur_8"].isna().all()
+    assert pts["reliance_blur_8"].isna().all() and pts["reliance_swap"].isna().all()  # no substitution rollouts
     graded = graded_probe_correlation(pts.reset_index())
     assert set(graded.index.get_level_values("reliance")) == {"reliance_gray", "reliance_blur_6"}
     assert graded["n"].le(2).all() and graded["rho"].isna().all()  # <= two checkpoints: no ranking to report

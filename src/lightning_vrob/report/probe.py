@@ -9,9 +9,10 @@ Spearman rank correlation of each probe metric with the reliance over all those 
 interval and n.
 
 Black-out reliance is 0 whenever a policy fails without either view, which leaves a correlation little to rank.
-The graded interventions give a second closed-loop reading where they were evaluated (in the study, the final
-checkpoints): ``reliance_gray``, ``reliance_blur_<k>`` = ``(S(x_wrist) - S(x_third)) / S(clean)`` of the
-corresponding pair (:data:`GRADED_RELIANCE`), correlated by :func:`graded_probe_correlation`.
+The other removals give a second closed-loop reading where they were evaluated (in the study, the final
+checkpoints): ``reliance_gray``, ``reliance_swap`` (substitution) and ``reliance_blur_<k>`` =
+``(S(x_wrist) - S(x_third)) / S(clean)`` of the corresponding pair (:data:`GRADED_RELIANCE`), correlated by
+:func:`graded_probe_correlation`.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ PROBE_METRICS: tuple[str, ...] = (
 
 GRADED_RELIANCE: dict[str, tuple[str, str]] = {
     "reliance_gray": ("gray_wrist", "gray_third"),
+    "reliance_swap": ("swap_wrist", "swap_third"),  # substitution: the in-distribution removal
     **{
         f"reliance_blur_{format_strength(k)}": (f"blur_wrist_{format_strength(k)}", f"blur_third_{format_strength(k)}")
         for k in DEFAULT_BLUR_STRENGTHS
