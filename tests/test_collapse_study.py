@@ -7,6 +7,7 @@ conditions, the report) and then again to check that a rerun does no work.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import sys
@@ -242,6 +243,8 @@ def test_a_new_encoder_is_a_study_of_its_own_gated_on_its_sft(study, tmp_path):
     write(34)
     assert study.encoder_gate(p) is None
     assert study.encoder_gate(study.Protocol(out=tmp_path)) is None  # v2's CNN: no gate
+    quick, _ = study.parse_args(["--encoder", "mobilenet", "--quick", "--out", str(tmp_path)])
+    assert quick.min_sft_clean == 0.0 and study.encoder_gate(dataclasses.replace(p, min_sft_clean=0.0)) is None
 
 
 def _log(path: Path, rows: list[tuple[int, float | str, float | str]]) -> Path:
