@@ -44,7 +44,9 @@ def bank_demos(out: Path, workers: int) -> Path:
 def last_step(run: str) -> int:
     """The run's last evaluated checkpoint in the study (5,000; 8,000 for a continuation twice as long)."""
     steps = [int(d.name[5:]) for d in (STUDY / run / "eval").glob("step=*") if (d / "views.jsonl").is_file()]
-    return max(steps, default=5000)
+    if not steps:  # its last checkpoint is not known before the study has evaluated it
+        raise SystemExit(f"--runs: {run!r} has no evaluated checkpoint in {STUDY} yet; run the study first")
+    return max(steps)
 
 
 def records_file(run: str) -> Path:
