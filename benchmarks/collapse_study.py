@@ -181,17 +181,22 @@ def first_runs(seed: int) -> list[Run]:
     ]
 
 
+def _at_mixed(name: str, view_aug: tuple[tuple[str, Any], ...]) -> Run:
+    """SFT K -> AT on 75 % of steps, ``view_aug`` (Swap or Dropout) on the other 25 % (seed 0, as the paper's)."""
+    return Run(
+        name,
+        0,
+        at=_with(AT2, prob=0.75),
+        swap=_with(view_aug, exclusive_with_at=True),
+        init_from_sft=True,
+        attacked="both",
+    )
+
+
 def other_runs() -> list[Run]:
     return [
         Run("sft_at", 0, at=AT2, init_from_sft=True, attacked="both"),
-        Run(
-            "sft_atswap",
-            0,
-            at=_with(AT2, prob=0.75),
-            swap=_with(SWAP, exclusive_with_at=True),
-            init_from_sft=True,
-            attacked="both",
-        ),  # fmt: skip
+        _at_mixed("sft_atswap", SWAP),
         Run("at_third", 0, at=_with(AT2, views="third"), attacked="third"),
         Run("at_wrist", 0, at=_with(AT2, views="wrist"), attacked="wrist"),
         Run("direct_at4", 0, at=_with(AT2, eps=4 / 255), attacked="both"),
@@ -227,14 +232,7 @@ def dropout_runs() -> list[Run]:
     return [
         Run("sft_dropout", 0, swap=DROPOUT, init_from_sft=True),
         Run("sft_dropout", 1, swap=DROPOUT, init_from_sft=True),
-        Run(
-            "sft_atdropout",
-            0,
-            at=_with(AT2, prob=0.75),
-            swap=_with(DROPOUT, exclusive_with_at=True),
-            init_from_sft=True,
-            attacked="both",
-        ),  # fmt: skip
+        _at_mixed("sft_atdropout", DROPOUT),
     ]
 
 
