@@ -3,10 +3,10 @@
     OMP_NUM_THREADS=1 MUJOCO_GL=egl .venv/bin/python benchmarks/substitution_v2.py --ckpt-dir <dir with <run>.pt>
 
 For each checkpoint (``<run>.pt`` in ``--ckpt-dir``: the v2 study's last checkpoints, step 5,000 (8,000 for the long
-Swap arm), recovered from git history as docs/results.md section 4 says) it runs the study's 40 held-out episodes (libero_spatial tasks 0-3, init
-states 30-39, the study's seeds, 128 px, full mesh detail as v2) under ``swap_third`` and ``swap_wrist``: the view
-replaced at every policy call by the same camera's frame of another task's demo at the matching step
-(:class:`lightning_vrob.sim.rollout.SubstitutionBank`). The bank: two expert demos per task (init states 0 and 1,
+Swap arm), recovered from git history as docs/results.md section 4 says) it runs the study's 40 held-out episodes
+(libero_spatial tasks 0-3, init states 30-39, the study's seeds, 128 px, full mesh detail as v2) under
+``swap_third`` and ``swap_wrist``: the view replaced at every policy call by the same camera's frame of another
+task's demo at the matching step (:class:`lightning_vrob.sim.rollout.SubstitutionBank`). The bank: two expert demos per task (init states 0 and 1,
 generated here at v2's detail with the study's generator settings, i.e. two of the demos v2 trained on), seed 0.
 
 Each episode's record is appended to ``benchmarks/results/collapse_study/<run>/eval/step=<S>/substitution.jsonl``
@@ -49,17 +49,22 @@ def last_step(run: str) -> int:
     return max(steps)
 
 
+def last_folder(run: str) -> Path:
+    """The study's records of the run's last evaluated checkpoint."""
+    return STUDY / run / "eval" / f"step={last_step(run)}"
+
+
 def records_file(run: str) -> Path:
     """Where a run's substitution episodes go: beside the study's own records of the same checkpoint, so the study's
     report (``collapse_study.py --report``) reads them with the rest (Table 3's swap columns, the regime under
     substitution)."""
-    return STUDY / run / "eval" / f"step={last_step(run)}" / "substitution.jsonl"
+    return last_folder(run) / "substitution.jsonl"
 
 
 def v2_records(run: str) -> list[dict[str, Any]]:
     from lightning_vrob._jsonio import read_jsonl
 
-    folder = STUDY / run / "eval" / f"step={last_step(run)}"
+    folder = last_folder(run)
     return [r for f in ("views.jsonl", "final.jsonl") if (folder / f).is_file() for r in read_jsonl(folder / f).rows]
 
 
