@@ -6,8 +6,9 @@ For each checkpoint (``<run>.pt`` in ``--ckpt-dir``: the v2 study's last checkpo
 Swap arm), recovered from git history as docs/results.md section 4 says) it runs the study's 40 held-out episodes
 (libero_spatial tasks 0-3, init states 30-39, the study's seeds, 128 px, full mesh detail as v2) under
 ``swap_third`` and ``swap_wrist``: the view replaced at every policy call by the same camera's frame of another
-task's demo at the matching step (:class:`lightning_vrob.sim.rollout.SubstitutionBank`). The bank: two expert demos per task (init states 0 and 1,
-generated here at v2's detail with the study's generator settings, i.e. two of the demos v2 trained on), seed 0.
+task's demo at the matching step (:class:`lightning_vrob.sim.rollout.SubstitutionBank`). The bank: two expert demos
+per task (init states 0 and 1, generated here at v2's detail with the study's generator settings, i.e. two of the
+demos v2 trained on), seed 0.
 
 Each episode's record is appended to ``benchmarks/results/collapse_study/<run>/eval/step=<S>/substitution.jsonl``
 (resumable), beside v2's own records of the same checkpoint (clean, black-out and mean-gray of each view), so the
