@@ -9,7 +9,10 @@ run and condition, so every comparison is paired):
                                        (+ the offline probe, logged during training, also at step 0)
   at the last one                      gray_third / gray_wrist (the view replaced by its mean colour: no
                                        information, none of a black frame's contrast), blur 6 / 8 of each view,
-                                       the seven shift axes at the severities chosen by the SFT sweep
+                                       the seven shift axes at the severities chosen by the SFT sweep; in a
+                                       study started with it (v3), swap_third / swap_wrist too (the view
+                                       replaced by another task's demo frame at the matching step, from a
+                                       fixed bank of the study's demos recorded in <out>/bank.json)
   severity sweep (SFT seed 0, last)    each axis at severities 1..5 on 20 episodes (init states 30-34); per
                                        axis the severity whose SFT success is in [20 %, 80 %], nearest 50 %
 
@@ -125,6 +128,10 @@ def study_mesh_detail(out: Path) -> int | str:
 SUITE = "libero_spatial"
 CHECKPOINT_CONDITIONS = ("clean", "blackout_third", "blackout_wrist")
 FINAL_VIEW_CONDITIONS = ("gray_third", "gray_wrist", *(f"blur_{v}_{s}" for s in (6, 8) for v in ("third", "wrist")))
+# The in-distribution removal (issue 27): the view replaced by the same camera's frame of another task's demo at the
+# matching step. In the finals of a study that starts with it (v3); v2's finals were recorded before it existed, so
+# its substitution episodes come from benchmarks/substitution_v2.py, into the same checkpoint folders.
+SUBSTITUTION_CONDITIONS = ("swap_third", "swap_wrist")
 BAND = (0.2, 0.8)  # the SFT success band a shift severity is chosen in (issue 12)
 DEFAULT_S_PER_EPISODE = 4.5  # 2 workers, before this process has measured its own
 DEFAULT_S_PER_STEP = 0.08
@@ -301,6 +308,7 @@ class Protocol:
     generate_workers: int | None = None  # demo generation processes (None: the preset's; 1: in this process)
     encoder: str = "cnn"  # see ENCODERS
     min_sft_clean: float = MIN_SFT_CLEAN  # a new encoder's gate (--quick: 0, toy sizes solve nothing)
+    substitution: bool = False  # the finals add SUBSTITUTION_CONDITIONS (a new study: v3)
 
     def __post_init__(self) -> None:
         if self.encoder not in ENCODERS:
@@ -315,6 +323,16 @@ class Protocol:
             )
         if self.steps not in self.eval_steps:
             raise ValueError(f"--eval-steps: must include the last step {self.steps}")
+        if self.substitution and len(self.tasks) < 2:
+            raise ValueError(
+                f"--tasks {list(self.tasks)}: the substitution condition shows another task's demo frame, so it "
+                "needs at least two tasks"
+            )
+
+    @property
+    def final_conditions(self) -> tuple[str, ...]:
+        """The conditions of a run's final evaluation (beside the checkpoints' clean and black-outs)."""
+        return (*FINAL_VIEW_CONDITIONS, *(SUBSTITUTION_CONDITIONS if self.substitution else ()), *SHIFT_AXES)
 
     def describe(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -324,7 +342,7 @@ class Protocol:
         d["suite"] = SUITE
         d["episodes_per_condition"] = len(self.tasks) * len(self.init_states)
         d["checkpoint_conditions"] = list(CHECKPOINT_CONDITIONS)
-        d["final_conditions"] = [*FINAL_VIEW_CONDITIONS, *SHIFT_AXES]
+        d["final_conditions"] = list(self.final_conditions)
         return d
 
 
@@ -439,6 +457,32 @@ def check_data(p: Protocol) -> dict[str, str]:
         _write_json(path, {"episodes_per_task": episodes, "sha256": got})
     _DATA_CHECKED[p.out] = got
     return got
+
+
+_BANKS: dict[Path, Any] = {}
+
+
+def substitution_bank(p: Protocol) -> Any:
+    """The fixed bank the ``swap_<view>`` episodes of every run and checkpoint draw from (paired across runs): two
+    demos per task of the study's own training demos (its detail, its frames), drawn with seed 0. Recorded in
+    ``<out>/bank.json`` on first use; a resumed study refuses another bank."""
+    if p.out in _BANKS:
+        return _BANKS[p.out]
+    from lightning_vrob.data import MultiViewChunkDataset
+    from lightning_vrob.sim.rollout import SubstitutionBank
+
+    check_data(p)  # the bank's demos are the ones the runs trained on
+    bank = SubstitutionBank.from_dataset(MultiViewChunkDataset(demo_paths(p)), per_task=2, seed=0)
+    path = p.out / "bank.json"
+    if path.is_file() and json.loads(path.read_text())["fingerprint"] != bank.fingerprint:
+        raise SystemExit(
+            f"{path}: this study's substitution episodes drew from bank {json.loads(path.read_text())['fingerprint']}, "
+            f"these demos give {bank.fingerprint}; restore the study's demo cache or start a new --out"
+        )
+    if not path.is_file():
+        _write_json(path, bank.describe())
+    _BANKS[p.out] = bank
+    return bank
 
 
 # ------------------------------------------------------------------------------------------------ rebuilds
@@ -667,7 +711,7 @@ def plan(p: Protocol, runs: Sequence[Run]) -> list[Job]:
         for r in group:
             if not any(j.kind == "sweep" for j in jobs):  # the final shift axes need the SFT sweep's severities
                 jobs += [Job("train", Run("sft", 0)), Job("sweep", Run("sft", 0), p.steps, "sweep", SHIFT_AXES)]
-            jobs.append(Job("final", r, last_step(r, p), "final", (*FINAL_VIEW_CONDITIONS, *SHIFT_AXES)))
+            jobs.append(Job("final", r, last_step(r, p), "final", p.final_conditions))
         for r in group:
             for s in eval_steps_of(r, p)[:-1]:
                 shared = r.parent is not None and s == p.sft_steps
@@ -838,6 +882,7 @@ def rollout(p: Protocol, run_: Run, step: int, specs: list[Any], path: Path, clo
         max_steps=p.max_steps,
         retry_errors=True,
         mesh_detail=study_mesh_detail(p.out),
+        substitution_bank=substitution_bank(p) if any(s.condition in SUBSTITUTION_CONDITIONS for s in specs) else None,
     )
     dt = time.perf_counter() - t0
     clock.eval_s += dt
@@ -1111,7 +1156,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace
     ap.add_argument("--encoder", choices=sorted(ENCODERS), default="cnn",
                     help="the policies' encoder: cnn (v2, every run) or mobilenet (a v3 study of its own at the preset's "
                          f"render detail: SFT, Direct AT, SFT->Swap per seed, v2's frozen severities, default --out "
-                         f"{V3_OUT.relative_to(REPO)}; its SFT seed 0 must first reach {MIN_SFT_CLEAN:.0%} clean)")  # fmt: skip
+                         f"{V3_OUT.relative_to(REPO)}; its SFT seed 0 must first reach {MIN_SFT_CLEAN * 100:.0f}%% clean)")  # fmt: skip
     ap.add_argument("--tasks", type=int, nargs="+", default=[0, 1, 2, 3])
     ap.add_argument("--init-states", type=int, nargs="+", default=list(range(30, 40)))
     ap.add_argument("--sweep-init-states", type=int, nargs="+", default=list(range(30, 35)))
@@ -1144,6 +1189,7 @@ def parse_args(argv: Sequence[str] | None) -> tuple[Protocol, argparse.Namespace
             tasks=(0,), init_states=(30,), sweep_init_states=(30,), seen_init_states=(1,), severities=(1, 3), max_steps=16, seeds=1,
             episodes_per_task=4, generate_workers=1, min_sft_clean=0.0,
         )  # fmt: skip
+    kw["substitution"] = new_encoder and len(kw["tasks"]) >= 2  # --quick: one task, no other task's frame to show
     try:
         return Protocol(**kw), a
     except ValueError as err:

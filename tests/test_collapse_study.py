@@ -247,6 +247,42 @@ def test_a_new_encoder_is_a_study_of_its_own_gated_on_its_sft(study, tmp_path):
     assert quick.min_sft_clean == 0.0 and study.encoder_gate(dataclasses.replace(p, min_sft_clean=0.0)) is None
 
 
+def test_a_new_study_has_the_substitution_condition_in_its_finals_from_a_fixed_bank(study, tmp_path, monkeypatch):
+    from lightning_vrob.data.synthetic import write_synthetic_libero_suite
+
+    v3, _ = study.parse_args(["--encoder", "mobilenet", "--out", str(tmp_path / "v3")])
+    finals = {j.run.key: j.conditions for j in study.plan(v3, study.study_runs(v3)) if j.kind == "final"}
+    assert set(finals) == {f"{n}_s{s}" for s in (0, 1) for n in ("sft", "direct_at", "sft_swap")}
+    assert all(c[6:8] == study.SUBSTITUTION_CONDITIONS for c in finals.values())
+    assert v3.describe()["final_conditions"] == list(v3.final_conditions)
+    v2, _ = study.parse_args(["--out", str(tmp_path / "v2")])  # recorded before it: substitution_v2.py's episodes
+    assert not set(study.SUBSTITUTION_CONDITIONS) & set(v2.final_conditions)
+    quick, _ = study.parse_args(["--encoder", "mobilenet", "--quick", "--out", str(tmp_path / "q")])
+    assert not quick.substitution  # one task: no other task's frame to show
+    with pytest.raises(ValueError, match=r"--tasks \[0\]: the substitution condition shows another task's demo"):
+        dataclasses.replace(v3, tasks=(0,))
+
+    # the bank: two of the study's own demos per task, seed 0, recorded once; a resume on other demos is refused
+    demos = tmp_path / "demos"
+    write_synthetic_libero_suite(demos, num_tasks=2, num_demos=3, length=6, image_size=8, init_states=[0, 1, 2],
+                                 benchmark_suite="libero_spatial")  # fmt: skip
+    monkeypatch.setattr(study, "demo_paths", lambda p: sorted(demos.glob("*.hdf5")))
+    monkeypatch.setattr(study, "check_data", lambda p: {})
+    monkeypatch.setattr(study, "_BANKS", {})
+    bank = study.substitution_bank(v3)
+    assert len(bank.episodes) == 4 and len({e.task for e in bank.episodes}) == 2
+    assert json.loads((v3.out / "bank.json").read_text()) == bank.describe()
+    assert study.substitution_bank(v3) is bank
+    other = tmp_path / "other"
+    write_synthetic_libero_suite(other, num_tasks=3, num_demos=3, length=6, image_size=8, init_states=[0, 1, 2],
+                                 benchmark_suite="libero_spatial")  # fmt: skip
+    monkeypatch.setattr(study, "demo_paths", lambda p: sorted(other.glob("*.hdf5")))
+    monkeypatch.setattr(study, "_BANKS", {})
+    with pytest.raises(SystemExit, match=rf"bank.json: this study's substitution episodes drew from bank "
+                                         rf"{bank.fingerprint}"):  # fmt: skip
+        study.substitution_bank(v3)
+
+
 def _log(path: Path, rows: list[tuple[int, float | str, float | str]]) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(
