@@ -404,6 +404,14 @@ def test_sft_continuations_use_global_steps(study, tmp_path):
     assert cfg["data"].seed == 0 and cfg["train"].seed == 0 and not cfg["rollout"].enabled
 
 
+def test_help_lists_every_option(study, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        study.parse_args(["--help"])
+    assert exit_.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())  # argparse wraps the lines
+    assert "--encoder" in out and "must first reach 85% clean" in out
+
+
 @pytest.mark.parametrize(
     "argv, match",
     [
