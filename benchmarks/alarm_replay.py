@@ -223,12 +223,14 @@ def _cell(r: dict[str, Any]) -> str:
 def table(result: dict[str, Any]) -> str:
     """``table.md``: the settings, the totals, the per-checkpoint agreement and the per-run classes."""
     names = list(result["settings"])
-    lines = ["# CollapseAlarm replayed on the v2 collapse study", ""]
+    lines = [f"# CollapseAlarm replayed on {result['protocol']['study']}", ""]
     lines += ["| setting | band | patience | require |", "|---|---|---|---|"]
     lines += [
         f"| {n} | [{s['low']}, {s['high']}] | {s['patience']} | {s['require']} |" for n, s in result["settings"].items()
     ]
-    lines += ["", "Totals over the 14 runs with a closed-loop regime (controls apart); leads in training steps:", ""]
+    n_runs = sum(1 for run in result["runs"] if run not in CONTROLS)
+    lines += ["", f"Totals over the {n_runs} runs with a closed-loop regime (controls apart); leads in training steps:"]
+    lines += [""]
     lines += ["| setting | hit | late | miss | false alarm | correct rejection | leads (hit +, late -) |"]
     lines += ["|---|---|---|---|---|---|---|"]
     for n in names:
@@ -270,7 +272,9 @@ def table(result: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Replay every run under every setting, write ``replay.json`` and ``table.md``; returns the result."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--study", type=Path, default=STUDY)
+    parser.add_argument("--study", type=Path, default=STUDY,
+                        help="the study's results folder (e.g. benchmarks/results/collapse_study_v3_mobilenet: "
+                             "replayed with the settings chosen on v2, the SFT band included, i.e. out of sample)")  # fmt: skip
     parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
@@ -280,7 +284,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "protocol": {
             "monitors": list(MONITORS),
             "sufficient_ratio": DEFAULT_SUFFICIENT_RATIO,
-            "sft_band_from": list(SFT_RUNS),
+            "study": str(args.study.relative_to(REPO)) if args.study.is_relative_to(REPO) else str(args.study),
+            "sft_band_from": [str((STUDY / r).relative_to(REPO)) for r in SFT_RUNS],  # v2's, for every study
             "step_mapping": "global_step = csv step + 1 (+ K for SFT->X runs); the step-0 at_start probe is left out",
             "lead": "crossing step - first firing in the collapse's direction (upper bound: the crossing is the "
             "first evaluated checkpoint showing it)",
