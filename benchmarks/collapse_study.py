@@ -471,8 +471,10 @@ def substitution_bank(p: Protocol) -> Any:
     from lightning_vrob.data import MultiViewChunkDataset
     from lightning_vrob.sim.rollout import SubstitutionBank
 
-    check_data(p)  # the bank's demos are the ones the runs trained on
-    bank = SubstitutionBank.from_dataset(MultiViewChunkDataset(demo_paths(p)), per_task=2, seed=0)
+    check_data(p)  # the bank's demos are the ones the runs trained on (the first `episodes` of each file)
+    episodes = p.episodes_per_task or study_preset(p.out, p.encoder)["data"].get("episodes_per_task")
+    data = MultiViewChunkDataset(demo_paths(p), max_episodes_per_file=episodes)
+    bank = SubstitutionBank.from_dataset(data, per_task=2, seed=0)
     path = p.out / "bank.json"
     if path.is_file() and json.loads(path.read_text())["fingerprint"] != bank.fingerprint:
         raise SystemExit(
