@@ -330,9 +330,19 @@ class Protocol:
             )
 
     @property
+    def final_parts(self) -> tuple[tuple[str, tuple[str, ...]], ...]:
+        """``(records file stem, conditions)`` of a run's final evaluation, in the order they are rolled out: v2's
+        one ``final`` part; with the substitution condition, the view removals (``removals``: gray and substituted
+        views) first, then ``final`` (blur and the shift axes)."""
+        if not self.substitution:
+            return (("final", (*FINAL_VIEW_CONDITIONS, *SHIFT_AXES)),)
+        removals = (*FINAL_VIEW_CONDITIONS[:2], *SUBSTITUTION_CONDITIONS)
+        return ("removals", removals), ("final", (*FINAL_VIEW_CONDITIONS[2:], *SHIFT_AXES))
+
+    @property
     def final_conditions(self) -> tuple[str, ...]:
         """The conditions of a run's final evaluation (beside the checkpoints' clean and black-outs)."""
-        return (*FINAL_VIEW_CONDITIONS, *(SUBSTITUTION_CONDITIONS if self.substitution else ()), *SHIFT_AXES)
+        return tuple(c for _, conds in self.final_parts for c in conds)
 
     def describe(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -709,11 +719,14 @@ def plan(p: Protocol, runs: Sequence[Run]) -> list[Job]:
             if r.name == "sft":  # training-init success: cheap (the policy mostly succeeds there), so early
                 jobs.append(Job("seen", r, p.steps, "seen", ("clean",)))
         group = [r for r in group if not r.control]  # a control: its last checkpoint, its own input only
-        # the finals (gray/blur/shift axes) test the paper's claims; earlier checkpoints only add curve points
-        for r in group:
-            if not any(j.kind == "sweep" for j in jobs):  # the final shift axes need the SFT sweep's severities
-                jobs += [Job("train", Run("sft", 0)), Job("sweep", Run("sft", 0), p.steps, "sweep", SHIFT_AXES)]
-            jobs.append(Job("final", r, last_step(r, p), "final", p.final_conditions))
+        # the finals (gray/blur/shift axes) test the paper's claims; earlier checkpoints only add curve points. A
+        # study with the substitution condition rolls every run's removals out before any run's blur and shift
+        # axes: they decide the regime question (does SFT->Swap survive either view's removal?)
+        for part, conds in p.final_parts:
+            for r in group:
+                if not any(j.kind == "sweep" for j in jobs):  # the final shift axes need the SFT sweep's severities
+                    jobs += [Job("train", Run("sft", 0)), Job("sweep", Run("sft", 0), p.steps, "sweep", SHIFT_AXES)]
+                jobs.append(Job("final", r, last_step(r, p), part, conds))
         for r in group:
             for s in eval_steps_of(r, p)[:-1]:
                 shared = r.parent is not None and s == p.sft_steps
@@ -936,7 +949,7 @@ def execute(job: Job, p: Protocol, clock: Clock) -> None:
             if sweep_rates(p) == before:  # every episode of the round ended with an error: do not spin
                 raise RuntimeError(f"sweep: a round completed no episode ({todo}); see the errors in {sweep_file(p)}")
         print(f"[sweep] chosen severities: {freeze_severities(p)}", flush=True)
-    elif job.kind == "final":  # blur of each view and the shift axes at the sweep's severities
+    elif job.kind == "final":  # gray, blur and substitution of each view, the shift axes at the sweep's severities
         specs = episode_specs(p, job.conditions, p.init_states, severities(p))
         rollout(p, job.run, job.step, specs, eval_file(p, job.run, job.step, job.part), clock, job.label)
     else:

@@ -251,10 +251,17 @@ def test_a_new_study_has_the_substitution_condition_in_its_finals_from_a_fixed_b
     from lightning_vrob.data.synthetic import write_synthetic_libero_suite
 
     v3, _ = study.parse_args(["--encoder", "mobilenet", "--out", str(tmp_path / "v3")])
-    finals = {j.run.key: j.conditions for j in study.plan(v3, study.study_runs(v3)) if j.kind == "final"}
-    assert set(finals) == {f"{n}_s{s}" for s in (0, 1) for n in ("sft", "direct_at", "sft_swap")}
-    assert all(c[6:8] == study.SUBSTITUTION_CONDITIONS for c in finals.values())
-    assert v3.describe()["final_conditions"] == list(v3.final_conditions)
+    finals = [j for j in study.plan(v3, study.study_runs(v3)) if j.kind == "final"]
+    runs = [f"{n}_s{s}" for s in (0, 1) for n in ("sft", "direct_at", "sft_swap")]
+    # per seed: every run's view removals (gray, substituted) before any run's blur and shift axes
+    assert [(j.run.key, j.part) for j in finals] == [(r, part) for s in (0, 3) for part in ("removals", "final")
+                                                     for r in runs[s : s + 3]]  # fmt: skip
+    assert {j.conditions for j in finals if j.part == "removals"} == {("gray_third", "gray_wrist", "swap_third",
+                                                                       "swap_wrist")}  # fmt: skip
+    rest = {j.conditions for j in finals if j.part == "final"}
+    assert rest == {(*study.FINAL_VIEW_CONDITIONS[2:], *study.SHIFT_AXES)}
+    assert sorted(v3.describe()["final_conditions"]) == sorted([*study.FINAL_VIEW_CONDITIONS,
+                                                                *study.SUBSTITUTION_CONDITIONS, *study.SHIFT_AXES])  # fmt: skip
     v2, _ = study.parse_args(["--out", str(tmp_path / "v2")])  # recorded before it: substitution_v2.py's episodes
     assert not set(study.SUBSTITUTION_CONDITIONS) & set(v2.final_conditions)
     quick, _ = study.parse_args(["--encoder", "mobilenet", "--quick", "--out", str(tmp_path / "q")])
