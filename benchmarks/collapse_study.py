@@ -572,11 +572,12 @@ def rebuild(run_: Run, p: Protocol, clock: Clock) -> None:
     print(f"[rebuild] {run_.key}: {dt:.0f} s; its log reproduces the recorded one ({n} values equal)", flush=True)
 
 
-# The stash: a weights-only copy (no optimiser state; lzma-compressed, 1.9 MB for the preset's policy: the
-# repository keeps files under 2 MB) of every finished run's checkpoint that still has work (episodes to roll
-# out, or an SFT->X run to start from it), kept in <out>/stash and committed with the records, so the next session
-# on a fresh machine continues on the very same policies without a rebuild. Lossless: the restored checkpoint
-# holds the same tensors bit for bit. A checkpoint leaves the stash once nothing needs it (git history keeps it).
+# The stash: a weights-only copy (no optimiser state; lzma-compressed, 1.9 MB for the preset's CNN policy) of every
+# finished run's checkpoint that still has work (episodes to roll out, or an SFT->X run to start from it), kept in
+# the git-ignored <out>/stash: model weights are never committed (tests/test_repo_hygiene.py). It lets a restarted
+# study on the same machine continue on the very same policies when a checkpoint folder was cleaned; a fresh machine
+# has neither and rebuilds (above). Lossless: the restored checkpoint holds the same tensors bit for bit. A
+# checkpoint leaves the stash once nothing needs it.
 STASH_DIR = "stash"
 TRAINING_STATE = ("optimizer_states", "lr_schedulers", "loops", "callbacks")  # not needed to evaluate or start from
 
