@@ -16,8 +16,9 @@ SFT->X runs train in their own trainer from the SFT checkpoint at step K: their 
 
 Closed-loop side. At each evaluated checkpoint (2,000 / 4,000 / 5,000; gray only at 5,000) the regime of
 :func:`lightning_vrob.metrics.regime` (default ``sufficient_ratio``) over the success rates clean / blackout_third /
-blackout_wrist, and over clean / gray_third / gray_wrist where gray was rolled out. A run *collapsed* when either
-regime is not ``both_needed`` at some checkpoint; its *crossing* is the first such checkpoint; the direction is the
+blackout_wrist, and over clean / gray_third / gray_wrist where gray was rolled out (``--families``; add
+``substitution`` for clean / swap_third / swap_wrist). A run *collapsed* when any of these regimes is not ``both_needed``
+at some checkpoint; its *crossing* is the first such checkpoint; the direction is the
 dominant view (``wrist_dominant`` -> ``wrist``). The true crossing lies between the previous evaluation of that
 condition family and the crossing (the window); leads are measured to the crossing, so they are upper bounds.
 
@@ -39,6 +40,8 @@ Settings (every one tried is reported):
   these two (no false alarm on them by construction).
 
     .venv/bin/python benchmarks/alarm_replay.py   # writes benchmarks/results/alarm_replay/{replay.json,table.md}
+    .venv/bin/python benchmarks/alarm_replay.py --study benchmarks/results/collapse_study_v3_mobilenet \
+        --families blackout gray substitution --out benchmarks/results/alarm_replay_v3
 """
 
 from __future__ import annotations
@@ -64,7 +67,14 @@ OUT = REPO / "benchmarks" / "results" / "alarm_replay"
 MONITORS = ("val/probe/grad_share_third", "val/probe/blackout_share_third")
 SFT_RUNS = ("sft_s0", "sft_s1", "sft_s2")  # from scratch, both_needed at every checkpoint: the band's reference
 CONTROLS = {"only_wrist_s0": "wrist", "only_third_s0": "third"}  # the view each one is trained to use alone
-FAMILIES = {"blackout": ("blackout_third", "blackout_wrist"), "gray": ("gray_third", "gray_wrist")}
+# The removal kinds a regime is read under; --families picks them (default: black-out and gray, the v2 rule). The
+# substitution (the view replaced by the same camera's frame of another episode) is the in-distribution removal.
+FAMILIES = {
+    "blackout": ("blackout_third", "blackout_wrist"),
+    "gray": ("gray_third", "gray_wrist"),
+    "substitution": ("swap_third", "swap_wrist"),
+}
+DEFAULT_FAMILIES = ("blackout", "gray")
 DIRECTION = {"wrist_dominant": "wrist", "third_dominant": "third", "either_sufficient": None}
 CLASSES = ("hit", "late", "miss", "false_alarm", "correct_rejection")
 
@@ -104,20 +114,21 @@ def probe_curve(run_dir: Path) -> dict[str, Any]:
     return {"steps": steps, "values": values, "offset": offset, "log_first_step": min(by_step)}
 
 
-def closed_loop(run_dir: Path) -> dict[int, dict[str, Any]]:
-    """Success counts and regimes per evaluated checkpoint.
+def closed_loop(run_dir: Path, families: tuple[str, ...] = DEFAULT_FAMILIES) -> dict[int, dict[str, Any]]:
+    """Success counts and regimes per evaluated checkpoint, under each removal kind of ``families``.
 
     Returns:
-        ``{step: {"rates": {cond: [successes, completed]}, "blackout": regime | None, "gray": regime | None}}``
-        (rates of clean and the four view removals only).
+        ``{step: {"rates": {cond: [successes, completed]}, <family>: regime | None, ...}}`` (rates of clean and
+        the families' view removals only; a family's regime is None where one of its conditions was not rolled out).
     """
     out = {}
     for d in sorted((run_dir / "eval").glob("step=*"), key=lambda p: int(p.name.split("=")[1])):
         records = [json.loads(line) for f in sorted(d.glob("*.jsonl")) for line in f.read_text().splitlines() if line]
         st = {c: v[POOLED] for c, v in success_stats(records).items()}
-        used = ("clean", *(c for pair in FAMILIES.values() for c in pair))
+        used = ("clean", *(c for f in families for c in FAMILIES[f]))
         point: dict[str, Any] = {"rates": {c: [st[c].successes, st[c].completed] for c in used if c in st}}
-        for family, (third_off, wrist_off) in FAMILIES.items():
+        for family in families:
+            third_off, wrist_off = FAMILIES[family]
             have = all(c in st and st[c].completed for c in ("clean", third_off, wrist_off))
             point[family] = (
                 regime(st["clean"].rate, st[third_off].rate, st[wrist_off].rate, DEFAULT_SUFFICIENT_RATIO)
@@ -129,9 +140,9 @@ def closed_loop(run_dir: Path) -> dict[int, dict[str, Any]]:
 
 
 def crossing(points: dict[int, dict[str, Any]]) -> dict[str, Any] | None:
-    """The first evaluated checkpoint whose black-out or gray regime is not ``both_needed`` (None: never)."""
+    """The first evaluated checkpoint whose regime under any of its families is not ``both_needed`` (None: never)."""
     for step, p in points.items():
-        for family in FAMILIES:
+        for family in (f for f in p if f != "rates"):
             if p[family] not in (None, "both_needed"):
                 earlier = [s for s, q in points.items() if s < step and q[family] is not None]
                 return {
@@ -184,7 +195,7 @@ def checkpoint_agreement(
             for step, p in r["closed_loop"].items():
                 if step not in verdicts:
                     continue
-                want = {DIRECTION[p[f]] for f in FAMILIES if p[f] not in (None, "both_needed")}
+                want = {DIRECTION[p[f]] for f in p if f != "rates" and p[f] not in (None, "both_needed")}
                 if want:
                     agrees = verdicts[step] in want or (None in want and verdicts[step] is not None)
                     cm["tp" if agrees else "fn"] += 1
@@ -224,6 +235,7 @@ def table(result: dict[str, Any]) -> str:
     """``table.md``: the settings, the totals, the per-checkpoint agreement and the per-run classes."""
     names = list(result["settings"])
     lines = [f"# CollapseAlarm replayed on {result['protocol']['study']}", ""]
+    lines += [f"A collapse: a regime other than both_needed under {', '.join(result['protocol']['families'])}.", ""]
     lines += ["| setting | band | patience | require |", "|---|---|---|---|"]
     lines += [
         f"| {n} | [{s['low']}, {s['high']}] | {s['patience']} | {s['require']} |" for n, s in result["settings"].items()
@@ -240,7 +252,8 @@ def table(result: dict[str, Any]) -> str:
     n_points = sum(next(iter(result["checkpoint_agreement"].values())).values())
     lines += ["", f"The band test alone (one validation, before patience) against the regime at each of the {n_points}"]
     lines += [
-        "evaluated checkpoints the runs validated themselves (positive: not both_needed under black-out or gray):"
+        "evaluated checkpoints the runs validated themselves (positive: not both_needed under "
+        f"{' or '.join(result['protocol']['families'])}):"
     ]
     lines += [""]
     lines += [
@@ -276,7 +289,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                         help="the study's results folder (e.g. benchmarks/results/collapse_study_v3_mobilenet: "
                              "replayed with the settings chosen on v2, the SFT band included, i.e. out of sample)")  # fmt: skip
     parser.add_argument("--out", type=Path, default=OUT)
+    parser.add_argument("--families", nargs="+", choices=sorted(FAMILIES), default=list(DEFAULT_FAMILIES),
+                        help="the removal kinds whose regime marks a collapse (default: %(default)s); 'substitution' "
+                             "adds swap_third / swap_wrist where they were rolled out")  # fmt: skip
     args = parser.parse_args(argv)
+    families = tuple(dict.fromkeys(args.families))
     t0 = time.perf_counter()
     sets = settings()
     runs = sorted(p.name for p in args.study.iterdir() if (p / "csv" / "metrics.csv").is_file())
@@ -284,6 +301,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "protocol": {
             "monitors": list(MONITORS),
             "sufficient_ratio": DEFAULT_SUFFICIENT_RATIO,
+            "families": list(families),
             "study": str(args.study.relative_to(REPO)) if args.study.is_relative_to(REPO) else str(args.study),
             "sft_band_from": [str((STUDY / r).relative_to(REPO)) for r in SFT_RUNS],  # v2's, for every study
             "step_mapping": "global_step = csv step + 1 (+ K for SFT->X runs); the step-0 at_start probe is left out",
@@ -297,7 +315,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     curves: dict[str, dict[str, Any]] = {}
     for run in runs:
         curve = curves[run] = probe_curve(args.study / run)
-        points = closed_loop(args.study / run)
+        points = closed_loop(args.study / run, families)
         cross = None if run in CONTROLS else crossing(points)
         shown = {k: [None if v is None else round(v, 5) for v in col] for k, col in curve["values"].items()}
         entry: dict[str, Any] = {
