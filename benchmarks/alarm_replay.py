@@ -296,12 +296,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     families = tuple(dict.fromkeys(args.families))
     t0 = time.perf_counter()
     sets = settings()
-    runs = sorted(p.name for p in args.study.iterdir() if (p / "csv" / "metrics.csv").is_file())
+    logged = sorted(p.name for p in args.study.iterdir() if (p / "csv" / "metrics.csv").is_file())
+    # A run still training (no summary.json yet) has no final checkpoint to judge it by: left out, and said.
+    unfinished = [r for r in logged if not (args.study / r / "summary.json").is_file()]
+    runs = [r for r in logged if r not in unfinished]
+    if unfinished:
+        print(f"[alarm_replay] left out, still training: {', '.join(unfinished)}", flush=True)
     result: dict[str, Any] = {
         "protocol": {
             "monitors": list(MONITORS),
             "sufficient_ratio": DEFAULT_SUFFICIENT_RATIO,
             "families": list(families),
+            "left_out_unfinished": unfinished,
             "study": str(args.study.relative_to(REPO)) if args.study.is_relative_to(REPO) else str(args.study),
             "sft_band_from": [str((STUDY / r).relative_to(REPO)) for r in SFT_RUNS],  # v2's, for every study
             "step_mapping": "global_step = csv step + 1 (+ K for SFT->X runs); the step-0 at_start probe is left out",
