@@ -17,9 +17,9 @@ SFT->X runs train in their own trainer from the SFT checkpoint at step K: their 
 Closed-loop side. At each evaluated checkpoint (2,000 / 4,000 / 5,000; gray only at 5,000) the regime of
 :func:`lightning_vrob.metrics.regime` (default ``sufficient_ratio``) over the success rates clean / blackout_third /
 blackout_wrist, and over clean / gray_third / gray_wrist where gray was rolled out (``--families``; add
-``substitution`` for clean / swap_third / swap_wrist). A run *collapsed* when any of these regimes is not ``both_needed``
-at some checkpoint; its *crossing* is the first such checkpoint; the direction is the
-dominant view (``wrist_dominant`` -> ``wrist``). The true crossing lies between the previous evaluation of that
+``substitution`` for clean / swap_third / swap_wrist). A run *collapsed* when any of these regimes is not
+``both_needed`` at some checkpoint; its *crossing* is the first such checkpoint; the direction is the dominant view
+(``wrist_dominant`` -> ``wrist``). The true crossing lies between the previous evaluation of that
 condition family and the crossing (the window); leads are measured to the crossing, so they are upper bounds.
 
 Classes per run and setting: **hit** (fired in the collapse's direction at or before the crossing; lead =
