@@ -58,13 +58,13 @@ def main(argv: list[str] | None = None) -> None:
     torch.manual_seed(0)
     if args.image_sizes:
         return sweep(args)
-    batch = random_batch(args.batch or 8, args.size or 224)
-    print(
-        f"batch {args.batch or 8}, two {args.size or 224}px views -> {args.image_size}px, {args.threads} threads, "
-        f"median of {args.repeats}"
-    )
+    if args.out is not None:  # the single-size path prints; only the sweep writes a record
+        ap.error("--out: needs --image-sizes (the record is the sweep's)")
+    kw, b, size = shape(args)
+    batch = random_batch(b, size, proprio=kw.get("proprio_dim", 8))
+    print(f"batch {b}, two {size}px views -> {args.image_size}px, {args.threads} threads, median of {args.repeats}")
     for name in args.variants.split(","):
-        m = MultiViewVLAModule(backbone=name, image_size=args.image_size).train()
+        m = MultiViewVLAModule(backbone=name, image_size=args.image_size, **kw).train()
         med, times = median_time(step_fn(m, batch), args.repeats)
         print(
             f"{name:14s} clean step {med * 1e3:8.1f} ms  (min {min(times) * 1e3:.1f}, max {max(times) * 1e3:.1f}; "
@@ -81,14 +81,19 @@ def preset_model() -> dict:
     return {k: v for k, v in cfg["model"].items() if k in keep}
 
 
+def shape(args: argparse.Namespace) -> tuple[dict, int, int]:
+    """The model settings, batch and raw view size a step is timed at (``--preset`` or the plain defaults)."""
+    kw = preset_model() if args.preset else {}
+    return kw, args.batch or (32 if args.preset else 8), args.size or (128 if args.preset else 224)
+
+
 def sweep(args: argparse.Namespace) -> dict:
     """Every variant at every ``--image-sizes``, in ``--rounds`` interleaved rounds; the record (and ``--out``)."""
     import json
     import platform
     import statistics
 
-    kw = preset_model() if args.preset else {}
-    b, size = args.batch or (32 if args.preset else 8), args.size or (128 if args.preset else 224)
+    kw, b, size = shape(args)
     batch = random_batch(b, size, proprio=kw.get("proprio_dim", 8))
     variants = args.variants.split(",")
     cells = [(v, s) for v in variants for s in args.image_sizes]
