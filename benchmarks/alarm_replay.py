@@ -38,6 +38,11 @@ Settings (every one tried is reported):
 - ``sft_band`` / ``sft_band_p1``: the band the three from-scratch SFT runs (never collapsed) span over all their
   validations and both shares, rounded outward to 0.01, with patience 3 / 1. The SFT runs are in-sample for
   these two (no false alarm on them by construction).
+- ``reference`` / ``reference_p1``: per-monitor bands read off the same seed's SFT run *of the replayed study*
+  with :func:`~lightning_vrob.callbacks.collapse_alarm.reference_bands` (ratio 0.5: a share must fall to half the
+  reference's smallest), patience 3 / 1. Added after the v2 and v3 replays above had shown that a fixed band does
+  not carry over between encoders, with every curve of both studies seen: no run is out of sample for them, and
+  each SFT run is its own reference (quiet by construction).
 
     .venv/bin/python benchmarks/alarm_replay.py   # writes benchmarks/results/alarm_replay/{replay.json,table.md}
     .venv/bin/python benchmarks/alarm_replay.py --study benchmarks/results/collapse_study_v3_mobilenet \
@@ -59,7 +64,7 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
-from lightning_vrob.callbacks.collapse_alarm import replay_alarm  # noqa: E402
+from lightning_vrob.callbacks.collapse_alarm import reference_bands, replay_alarm  # noqa: E402
 from lightning_vrob.metrics import DEFAULT_SUFFICIENT_RATIO, POOLED, regime, success_stats  # noqa: E402
 
 STUDY = REPO / "benchmarks" / "results" / "collapse_study"
@@ -182,7 +187,7 @@ def checkpoint_agreement(
     """
     out: dict[str, dict[str, int]] = {}
     for kw in sets.values():
-        label = f"[{kw['low']}, {kw['high']}] {kw['require']}"
+        label = f"{setting_label(kw)} {kw['require']}"
         if label in out:
             continue
         cm = dict(tp=0, fp=0, fn=0, tn=0)
@@ -190,7 +195,8 @@ def checkpoint_agreement(
             if run in CONTROLS:
                 continue
             c = curves[run]
-            once = replay_alarm(c["values"], c["steps"], monitors=MONITORS, **{**kw, "patience": 1})
+            once_kw = replay_kwargs({**kw, "patience": 1}, r.get("reference_bands"))
+            once = replay_alarm(c["values"], c["steps"], monitors=MONITORS, **once_kw)
             verdicts = {h["step"]: h["direction"] for h in once.history}
             for step, p in r["closed_loop"].items():
                 if step not in verdicts:
@@ -211,8 +217,14 @@ def sft_band() -> tuple[float, float]:
     return math.floor(min(vals) * 100) / 100, math.ceil(max(vals) * 100) / 100
 
 
+REFERENCE_RATIO = 0.5
+
+
 def settings() -> dict[str, dict[str, Any]]:
-    """Every setting replayed (see the module docstring for the rule behind each)."""
+    """Every setting replayed (see the module docstring for the rule behind each).
+
+    A ``reference`` setting has no fixed band: :func:`replay_kwargs` reads one per run off its seed's SFT run.
+    """
     lo, hi = sft_band()
     return {
         "default": dict(low=0.2, high=0.8, patience=3, require="any"),
@@ -220,7 +232,38 @@ def settings() -> dict[str, dict[str, Any]]:
         "patience1_all": dict(low=0.2, high=0.8, patience=1, require="all"),
         "sft_band": dict(low=lo, high=hi, patience=3, require="any"),
         "sft_band_p1": dict(low=lo, high=hi, patience=1, require="any"),
+        "reference": dict(reference=REFERENCE_RATIO, patience=3, require="any"),
+        "reference_p1": dict(reference=REFERENCE_RATIO, patience=1, require="any"),
     }
+
+
+def reference_of(study: Path, run: str) -> str:
+    """The SFT run whose bands a ``reference`` setting uses for ``run``: the same seed's ``sft_s<k>`` in ``study``.
+
+    Raises:
+        ValueError: the run's name has no seed, or the study has no SFT run for it.
+    """
+    m = re.search(r"_s(\d+)$", run)
+    ref = f"sft_s{m.group(1)}" if m else None
+    if ref is None or not (study / ref / "csv" / "metrics.csv").is_file():
+        raise ValueError(
+            f"{study}/{run}: no same-seed SFT run ({ref or 'no _s<k> seed in the name'}) to read bands off"
+        )
+    return ref
+
+
+def replay_kwargs(kw: dict[str, Any], bands: dict[str, tuple[float, float]] | None) -> dict[str, Any]:
+    """:func:`replay_alarm`'s keyword arguments for one setting and run (``bands``: the run's reference bands)."""
+    if "reference" not in kw:
+        return kw
+    return {"patience": kw["patience"], "require": kw["require"], "bands": bands}
+
+
+def setting_label(kw: dict[str, Any]) -> str:
+    """A setting's band, as the tables show it."""
+    if "reference" in kw:
+        return f"same seed's SFT x{kw['reference']}"
+    return f"[{kw['low']}, {kw['high']}]"
 
 
 def _cell(r: dict[str, Any]) -> str:
@@ -237,9 +280,7 @@ def table(result: dict[str, Any]) -> str:
     lines = [f"# CollapseAlarm replayed on {result['protocol']['study']}", ""]
     lines += [f"A collapse: a regime other than both_needed under {', '.join(result['protocol']['families'])}.", ""]
     lines += ["| setting | band | patience | require |", "|---|---|---|---|"]
-    lines += [
-        f"| {n} | [{s['low']}, {s['high']}] | {s['patience']} | {s['require']} |" for n, s in result["settings"].items()
-    ]
+    lines += [f"| {n} | {setting_label(s)} | {s['patience']} | {s['require']} |" for n, s in result["settings"].items()]
     n_runs = sum(1 for run in result["runs"] if run not in CONTROLS)
     lines += ["", f"Totals over the {n_runs} runs with a closed-loop regime (controls apart); leads in training steps:"]
     lines += [""]
@@ -330,13 +371,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "crossing": cross,
             "settings": {},
         }
+        ref = reference_of(args.study, run)  # an SFT run is its own reference (in-sample)
+        entry["reference"] = ref
+        ref_values = probe_curve(args.study / ref)["values"]
+        entry["reference_bands"] = reference_bands(ref_values, monitors=MONITORS, ratio=REFERENCE_RATIO)
         if run in CONTROLS and curve["log_first_step"] > 0:
             entry["note"] = (
                 f"training log starts at step {curve['log_first_step']} (a resumed run): validations before "
                 f"{curve['steps'][0]} are not in the records"
             )
         for name, kw in sets.items():
-            rep = replay_alarm(curve["values"], curve["steps"], monitors=MONITORS, **kw)
+            rep = replay_alarm(curve["values"], curve["steps"], monitors=MONITORS,
+                               **replay_kwargs(kw, entry.get("reference_bands")))  # fmt: skip
             fired = [{"step": f["step"], "direction": f["direction"]} for f in rep.fired]
             if run in CONTROLS:
                 hit = any(f["direction"] == CONTROLS[run] for f in fired)

@@ -63,3 +63,36 @@ def test_unknown_family_is_refused(replay, capsys):
     with pytest.raises(SystemExit):
         replay.main(["--families", "blur"])
     assert "--families" in capsys.readouterr().err
+
+
+def _log(run_dir: Path, shares: list[tuple[float, float]]) -> None:
+    """A run's ``csv/metrics.csv`` (one validation row per 1,000 steps), ``config.json`` and ``summary.json``."""
+    (run_dir / "csv").mkdir(parents=True, exist_ok=True)
+    lines = ["step,val/loss,val/probe/grad_share_third,val/probe/blackout_share_third"]
+    lines += [f"{1000 * (i + 1) - 1},0.1,{g},{b}" for i, (g, b) in enumerate(shares)]
+    (run_dir / "csv" / "metrics.csv").write_text("\n".join(lines) + "\n")
+    (run_dir / "config.json").write_text(json.dumps({"train": {"init_from": None}}))
+    (run_dir / "summary.json").write_text("{}")
+
+
+def test_reference_setting_reads_bands_off_the_same_seeds_sft(replay, tmp_path):
+    # SFT leans on the wrist (shares 0.2-0.3, below the fixed band's 0.2 edge once): the fixed band false-alarms on
+    # it, its own bands (0.1, ...) do not; a run whose share falls to 0.05 fires under both
+    study = tmp_path / "study"
+    _log(study / "sft_s0", [(0.3, 0.25), (0.19, 0.2), (0.22, 0.21)])
+    _log(study / "direct_at_s0", [(0.25, 0.3), (0.05, 0.2), (0.04, 0.2)])
+    for run, third in (("sft_s0", 0), ("direct_at_s0", 9)):
+        _write(study / run, 3000, "views", {"clean": 10, "blackout_third": third, "blackout_wrist": 0})
+    out = replay.main(["--study", str(study), "--out", str(tmp_path / "out")])
+    sft, at = out["runs"]["sft_s0"], out["runs"]["direct_at_s0"]
+    assert sft["reference"] == at["reference"] == "sft_s0"
+    assert at["reference_bands"]["val/probe/grad_share_third"] == pytest.approx((0.095, 0.65))
+    assert sft["settings"]["patience1"]["class"] == "false_alarm"
+    assert sft["settings"]["reference_p1"]["class"] == "correct_rejection"
+    assert at["settings"]["reference_p1"]["class"] == "hit"
+    assert at["settings"]["reference_p1"]["fired"][0] == {"step": 2000, "direction": "wrist"}
+    assert "same seed's SFT x0.5" in (tmp_path / "out" / "table.md").read_text()
+
+    (study / "sft_s0" / "csv" / "metrics.csv").unlink()
+    with pytest.raises(ValueError, match="no same-seed SFT run"):
+        replay.main(["--study", str(study), "--out", str(tmp_path / "out")])

@@ -19,6 +19,7 @@ from _toy import PooledLinearPolicy, PooledViewData  # noqa: E402
 from lightning_vrob.callbacks.collapse_alarm import (  # noqa: E402
     CollapseAlarm,
     raise_swap_probability,
+    reference_bands,
     replay_alarm,
 )
 from lightning_vrob.callbacks.fast_at import FastATCallback  # noqa: E402
@@ -390,3 +391,75 @@ def test_a_probe_that_did_not_run_is_not_counted_again(tmp_path):
     assert probed == [2, 4, 6, 8]  # epochs 2, 4, 6, 8
     assert [h["step"] for h in alarm.history] == probed  # the validations without a probe are skipped
     assert [f["step"] for f in alarm.fired] == [4, 8]  # two real measurements each, never one counted twice
+
+
+# ------------------------------------------------------------------------------------------------ per-monitor bands
+def test_bands_per_monitor_live_and_replayed(tmp_path):
+    """Shares of 0.1-0.15 are collapsed under the default band but healthy under a reference band that sits lower;
+    the live callback and the replay agree with per-monitor bands, and the banded alarm's state key differs."""
+    from lightning.pytorch.loggers import CSVLogger
+
+    bands = {"a": (0.05, 0.9), "b": (0.12, 0.95)}
+    banded = CollapseAlarm(monitors=("a", "b"), patience=1, bands=bands, name="banded")
+    plain = CollapseAlarm(monitors=("a", "b"), patience=1, name="plain")
+    assert banded.bands == bands and plain.bands == {"a": (0.2, 0.8), "b": (0.2, 0.8)}
+    assert CollapseAlarm(monitors=("a", "b"), bands={"a": (0.2, 0.8)}).bands["b"] == (0.2, 0.8)
+    data = PooledViewData()
+    trainer = _short_trainer(tmp_path, [banded, plain], len(SCRIPT), CSVLogger(tmp_path, name="run", version=0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        trainer.fit(_ScriptedShares(), DataLoader(data, batch_size=8), DataLoader(data, batch_size=16))
+    columns = {"a": [a for a, _ in SCRIPT], "b": [b for _, b in SCRIPT]}
+    for alarm, kw in ((banded, dict(bands=bands)), (plain, {})):
+        replay = replay_alarm(columns, range(1, len(SCRIPT) + 1), monitors=("a", "b"), patience=1, **kw)
+        assert replay.history == alarm.history
+        assert replay.fired_steps == [f["step"] for f in alarm.fired]
+    # (0.1, 0.5) at 2 and (0.1, nan) at 4 are wrist-collapsed under [0.2, 0.8] but healthy in a's (0.05, 0.9);
+    # b's 0.1 at 3 and 7 is below its 0.12; (0.9, 0.95) at 8 sits on both high edges (not above): healthy
+    assert [f["step"] for f in plain.fired] == [2, 3, 4, 6, 8, 9, 10, 11, 12]
+    assert [f["step"] for f in banded.fired] == [3, 6, 7, 11]
+    assert banded.state_key != plain.state_key
+    # no bands: the state key is the one checkpoints saved before bands existed carry
+    assert CollapseAlarm().state_key == (
+        "CollapseAlarm{'monitors': ('val/probe/grad_share_third', 'val/probe/blackout_share_third'), 'low': 0.2, "
+        "'high': 0.8, 'patience': 3, 'require': 'any', 'action': 'warn'}"
+    )
+
+
+def test_bands_validation_errors():
+    with pytest.raises(ValueError, match=r"bands: 'c' is not among the monitors"):
+        CollapseAlarm(monitors=("a",), bands={"c": (0.1, 0.9)})
+    for bad in ((0.5, 0.4), (0.1,), (-0.1, 0.5), (0.1, 1.5), "ab", (0.1, None)):
+        with pytest.raises(ValueError, match=r"bands\['a'\]: expected \(low, high\)"):
+            CollapseAlarm(monitors=("a",), bands={"a": bad})
+    with pytest.raises(ValueError, match="bands: expected a mapping"):
+        replay_alarm({"a": [0.5]}, [1], bands=[(0.1, 0.9)])
+    with pytest.raises(ValueError, match=r"bands: 'b' is not among the monitors"):
+        replay_alarm({"a": [0.5]}, [1], bands={"b": (0.1, 0.9)})
+
+
+def test_reference_bands_from_a_logged_run():
+    rows = [{"g": 0.28, "b": 0.21}, {"g": 0.24, "b": None}, {"g": 0.21, "b": NAN}, {"g": 0.3, "b": 0.35}]
+    bands = reference_bands(rows)
+    assert bands == {"g": pytest.approx((0.105, 0.65)), "b": pytest.approx((0.105, 0.675))}
+    assert reference_bands(rows, monitors=("g",), ratio=0.25) == {"g": pytest.approx((0.0525, 0.825))}
+    # the reference itself never falls out of its own bands: a replay on it is quiet by construction
+    assert replay_alarm(rows, [1, 2, 3, 4], patience=1, bands=bands).fired == []
+    # a collapsed run under the reference's bands: the share falls to a third of the reference's smallest
+    assert replay_alarm({"g": [0.25, 0.07]}, [1, 2], patience=1, bands={"g": bands["g"]}).fired_steps == [2]
+
+
+def test_reference_bands_errors():
+    for ratio in (0, 1, 1.5, "half", None):
+        with pytest.raises(ValueError, match=r"ratio: expected a number in \(0, 1\)"):
+            reference_bands({"g": [0.3]}, ratio=ratio)
+    with pytest.raises(ValueError, match="no finite value of 'b'"):
+        reference_bands({"g": [0.3, 0.4], "b": [None, NAN]})
+    with pytest.raises(ValueError, match="'g' is a share in"):
+        reference_bands({"g": [0.3, 1.7]})
+    with pytest.raises(ValueError, match="expected numbers or None for 'g'"):
+        reference_bands({"g": ["x"]})
+    with pytest.raises(ValueError, match="values: expected"):
+        reference_bands("metrics.csv")
+    with pytest.raises(ValueError, match="monitors: expected"):
+        reference_bands({"g": [0.3]}, monitors=())

@@ -64,6 +64,37 @@ def _check_decision_args(low: Any, high: Any, patience: Any, require: Any) -> tu
     return float(low), float(high), patience
 
 
+_Band = tuple[float, float]
+
+
+def _is_list_like(x: Any) -> bool:
+    """A sized, ordered collection that is not a string or a mapping (a list, tuple, range, numpy array ...)."""
+    return not isinstance(x, (str, bytes, Mapping)) and hasattr(x, "__len__") and hasattr(x, "__getitem__")
+
+
+def _check_bands(bands: Any, monitors: Sequence[str]) -> dict[str, _Band]:
+    """Validate per-monitor bands: a mapping of monitored names to ``(low, high)`` with ``0 <= low < high <= 1``.
+
+    Returns:
+        ``{monitor: (low, high)}`` as floats.
+
+    Raises:
+        ValueError: ``bands`` is not such a mapping, names a metric outside ``monitors`` or holds a bad pair (the
+            message names the key and its value).
+    """
+    if not isinstance(bands, Mapping):
+        raise ValueError(f"bands: expected a mapping of monitor names to (low, high), got {type(bands).__name__}")
+    out: dict[str, _Band] = {}
+    for m, band in bands.items():
+        if m not in monitors:
+            raise ValueError(f"bands: {m!r} is not among the monitors {list(monitors)}")
+        ok = _is_list_like(band) and len(band) == 2 and all(is_real(v, 0, 1) for v in band) and band[0] < band[1]
+        if not ok:
+            raise ValueError(f"bands[{m!r}]: expected (low, high) with 0 <= low < high <= 1, got {band!r}")
+        out[m] = (float(band[0]), float(band[1]))
+    return out
+
+
 def _check_monitors(monitors: Any) -> None:
     """Check that ``monitors`` is a non-empty sequence of metric names.
 
@@ -96,9 +127,14 @@ def _finite_shares(monitors: Sequence[str], get: Callable[[str], Any]) -> tuple[
     return values, missing
 
 
-def _classify(values: Mapping[str, float], low: float, high: float, require: str) -> _Direction | None:
-    """Collapse direction of one validation's shares: ``"wrist"``, ``"third"`` or None (healthy or mixed)."""
-    flags: list[_Direction | None] = [("wrist" if v < low else "third" if v > high else None) for v in values.values()]
+def _classify(values: Mapping[str, float], bands: Mapping[str, _Band], require: str) -> _Direction | None:
+    """Collapse direction of one validation's shares: ``"wrist"``, ``"third"`` or None (healthy or mixed).
+
+    ``bands`` holds each monitor's ``(low, high)``.
+    """
+    flags: list[_Direction | None] = [
+        ("wrist" if v < bands[m][0] else "third" if v > bands[m][1] else None) for m, v in values.items()
+    ]
     if require == "all":
         return flags[0] if flags and flags[0] is not None and all(f == flags[0] for f in flags) else None
     seen = {f for f in flags if f is not None}
@@ -125,8 +161,7 @@ def _decide(
     count: int,
     direction: _Direction | None,
     *,
-    low: float,
-    high: float,
+    bands: Mapping[str, _Band],
     patience: int,
     require: str,
 ) -> _Decision:
@@ -139,15 +174,14 @@ def _decide(
         values: the finite monitored shares of this validation (non-empty).
         count: the streak carried from the previous counted validation.
         direction: that streak's direction.
-        low: lower edge of the healthy band.
-        high: upper edge of the healthy band.
+        bands: each monitor's healthy band ``(low, high)``.
         patience: streak length that fires.
         require: ``"any"`` or ``"all"``.
 
     Returns:
         The :class:`_Decision`.
     """
-    verdict = _classify(values, low, high, require)
+    verdict = _classify(values, bands, require)
     if verdict is None:
         count, direction = 0, None
     elif verdict == direction:
@@ -179,6 +213,11 @@ class CollapseAlarm(NamedCallback):
     value) is stale and left out the same way, so the streak counts probe measurements, never one measurement twice.
     :func:`replay_alarm` runs the same decision offline over logged values.
 
+    The band can also be set per monitor (``bands``), e.g. read off the user's own SFT run with
+    :func:`reference_bands`: the closed-loop study found that a healthy run's shares depend on the encoder (a
+    from-scratch CNN's SFT sat at 0.33-0.66, an ImageNet MobileNetV2's at 0.14-0.29), so no one fixed band suits both
+    (``docs/results.md``, section 11).
+
     Why these defaults: the paper's gradient analysis (Appendix C) finds a third-view share of 0.435 while
     the policy still uses both views and 0.146 once it has become wrist-dominant; a share outside
     ``[0.2, 0.8]`` means one view carries more than four times the other's gradient mass. ``patience=3``
@@ -190,6 +229,8 @@ class CollapseAlarm(NamedCallback):
         low: lower edge of the healthy band (share below: wrist-dominant).
         high: upper edge of the healthy band (share above: third-dominant).
         patience: consecutive collapsed validations before firing (the paper's "M").
+        bands: per-monitor healthy bands ``{monitor: (low, high)}`` (e.g. from :func:`reference_bands`); a
+            monitor without one uses ``low`` and ``high``.
         require: ``"any"`` or ``"all"`` monitored shares out of band.
         action: ``"warn"`` (only warn), ``"stop"`` (warn, then ``trainer.should_stop = True``, decided
             jointly over ranks) or ``"swap"`` (warn, then raise the probability of the trainer's
@@ -226,6 +267,8 @@ class CollapseAlarm(NamedCallback):
         patience: int = 3,
         require: Literal["any", "all"] = "any",
         action: Literal["warn", "stop", "swap"] = "warn",
+        *,
+        bands: Mapping[str, tuple[float, float]] | None = None,
         swap_increment: float = 0.25,
         max_swap_prob: float = 0.5,
         name: str | None = None,
@@ -241,6 +284,8 @@ class CollapseAlarm(NamedCallback):
         if action == "swap" and swap_increment <= 0:
             raise ValueError(f"swap_increment: expected > 0 with action='swap', got {swap_increment!r}")
         self._monitors = tuple(monitors)
+        self._given_bands = _check_bands(bands, self._monitors) if bands is not None else {}
+        self._bands = {m: self._given_bands.get(m, (self._low, self._high)) for m in self._monitors}
         self._require = require
         self._action = action
         self._swap_increment = float(swap_increment)
@@ -256,14 +301,11 @@ class CollapseAlarm(NamedCallback):
 
     @override
     def _state_key_arguments(self) -> dict[str, Any]:
-        return dict(
-            monitors=self._monitors,
-            low=self._low,
-            high=self._high,
-            patience=self._patience,
-            require=self._require,
-            action=self._action,
-        )
+        # bands enter the key only when given, so checkpoints saved before they existed still restore
+        args: dict[str, Any] = dict(monitors=self._monitors, low=self._low, high=self._high)
+        if self._given_bands:
+            args["bands"] = self._given_bands
+        return dict(**args, patience=self._patience, require=self._require, action=self._action)
 
     @property
     def consecutive(self) -> int:
@@ -277,7 +319,12 @@ class CollapseAlarm(NamedCallback):
 
     def classify(self, values: Mapping[str, float]) -> str | None:
         """Collapse direction of one validation's shares: ``"wrist"``, ``"third"`` or None (healthy/mixed)."""
-        return _classify(values, self._low, self._high, self._require)
+        return _classify(values, {m: self._bands.get(m, (self._low, self._high)) for m in values}, self._require)
+
+    @property
+    def bands(self) -> dict[str, tuple[float, float]]:
+        """Each monitor's healthy band ``(low, high)``."""
+        return dict(self._bands)
 
     @override
     def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
@@ -313,8 +360,7 @@ class CollapseAlarm(NamedCallback):
             values,
             self._count,
             self._direction,
-            low=self._low,
-            high=self._high,
+            bands=self._bands,
             patience=self._patience,
             require=self._require,
         )
@@ -326,10 +372,12 @@ class CollapseAlarm(NamedCallback):
             return None
         fired = d.fired
         self.fired.append({"step": int(trainer.global_step), "direction": fired, "values": values})
-        shown = ", ".join(f"{k}={v:.3f}" for k, v in values.items())
+        shown = ", ".join(
+            f"{k}={v:.3f} (healthy [{self._bands[k][0]:.3g}, {self._bands[k][1]:.3g}])" for k, v in values.items()
+        )
         rank_zero_warn(
             f"CollapseAlarm: {fired}-dominant view collapse for {self._patience} consecutive validations at step "
-            f"{trainer.global_step} ({shown}; healthy band [{self._low}, {self._high}]); action={self._action!r}"
+            f"{trainer.global_step} ({shown}); action={self._action!r}"
         )
         if self._action == "stop":
             trainer.should_stop = True
@@ -393,11 +441,6 @@ class AlarmReplay:
         return {h["step"]: h["count"] for h in self.history}
 
 
-def _is_list_like(x: Any) -> bool:
-    """A sized, ordered collection that is not a string or a mapping (a list, tuple, range, numpy array ...)."""
-    return not isinstance(x, (str, bytes, Mapping)) and hasattr(x, "__len__") and hasattr(x, "__getitem__")
-
-
 def _rows(values: Any) -> tuple[list[Mapping[str, Any]], list[str]]:
     """Per-validation value mappings and the metric names seen, in first-seen order (checks ``values``)."""
     if isinstance(values, Mapping):
@@ -428,6 +471,7 @@ def replay_alarm(
     high: float = 0.8,
     patience: int = 3,
     require: Literal["any", "all"] = "any",
+    bands: Mapping[str, tuple[float, float]] | None = None,
 ) -> AlarmReplay:
     """Replay :class:`CollapseAlarm`'s decision over logged validations, without a trainer.
 
@@ -445,6 +489,7 @@ def replay_alarm(
         high: upper edge of the healthy band (share above: third-dominant).
         patience: consecutive collapsed validations before firing.
         require: ``"any"`` or ``"all"`` monitored shares out of band.
+        bands: per-monitor healthy bands, as :class:`CollapseAlarm`'s.
 
     Returns:
         The :class:`AlarmReplay`.
@@ -452,7 +497,7 @@ def replay_alarm(
     Raises:
         ValueError: ``values`` is neither form or its sequences differ in length; ``steps`` does not give one
             integer per validation; ``monitors`` is empty or not names; ``low``, ``high``, ``patience`` or
-            ``require`` is out of range (the same messages as :class:`CollapseAlarm`).
+            ``require`` is out of range, or ``bands`` is malformed (the same messages as :class:`CollapseAlarm`).
 
     Example:
         >>> r = replay_alarm({"val/probe/grad_share_third": [0.5, 0.1, 0.1, 0.1]}, [1000, 2000, 3000, 4000], patience=2)
@@ -470,6 +515,8 @@ def replay_alarm(
     if monitors is None:
         monitors = names
     _check_monitors(monitors)
+    given = _check_bands(bands, monitors) if bands is not None else {}
+    per_monitor = {m: given.get(m, (low, high)) for m in monitors}
     count = 0
     direction: _Direction | None = None
     history: list[dict[str, Any]] = []
@@ -484,12 +531,66 @@ def replay_alarm(
         if not shares:
             skipped.append(int(step))
             continue
-        d = _decide(shares, count, direction, low=low, high=high, patience=patience, require=require)
+        d = _decide(shares, count, direction, bands=per_monitor, patience=patience, require=require)
         count, direction = d.next_count, d.direction  # the same state flow as CollapseAlarm.update
         history.append({"step": int(step), "direction": d.verdict, "count": d.count})
         if d.fired is not None:
             fired.append({"step": int(step), "direction": d.fired, "values": shares})
     return AlarmReplay(history, fired, skipped)
+
+
+def reference_bands(
+    values: Mapping[str, Sequence[Any]] | Sequence[Mapping[str, Any]],
+    *,
+    monitors: Sequence[str] | None = None,
+    ratio: float = 0.5,
+) -> dict[str, tuple[float, float]]:
+    """Per-monitor healthy bands read off a reference run that uses both views (e.g. the user's own SFT run).
+
+    A monitor's band is ``(ratio * smallest, 1 - ratio * (1 - largest))`` over the reference's validations: with
+    the default 0.5 a share has to fall to half the reference's smallest value (or its complement, the wrist's part,
+    to half the reference's smallest) to count as collapsed. Why relative to a reference: how much a healthy
+    policy's loss leans on each view depends on the encoder and the task (``docs/results.md``, section 11: a fixed
+    band that suited a from-scratch CNN false-alarmed on an ImageNet encoder's healthy runs). The reference must be a
+    run known to need both views in the closed loop (its regime ``both_needed``); leave out the probe that
+    :class:`~lightning_vrob.callbacks.view_reliance.ViewRelianceProbe` runs before training (``at_start``), which
+    measures untrained weights.
+
+    Args:
+        values: the reference's logged shares per validation, in either form :func:`replay_alarm` takes (e.g. the
+            validation rows of its ``metrics.csv``); None and non-finite values are left out.
+        monitors: the metric names to calibrate (None: every name in ``values``).
+        ratio: in ``(0, 1)``: how far, as a fraction of the reference's margin to 0 (or 1), a share may go.
+
+    Returns:
+        ``{monitor: (low, high)}``, to pass as ``bands`` to :class:`CollapseAlarm` or :func:`replay_alarm`.
+
+    Raises:
+        ValueError: ``values`` is in neither form, ``monitors`` is empty or not names, ``ratio`` is outside
+            ``(0, 1)``, or a monitor has no finite value in ``[0, 1]`` (the message names it).
+
+    Example:
+        >>> reference_bands({"val/probe/grad_share_third": [0.28, 0.24, 0.21]})
+        {'val/probe/grad_share_third': (0.105, 0.64)}
+    """
+    if not is_real(ratio, 0, 1) or not 0 < ratio < 1:
+        raise ValueError(f"ratio: expected a number in (0, 1), got {ratio!r}")
+    rows, names = _rows(values)
+    if monitors is None:
+        monitors = names
+    _check_monitors(monitors)
+    bands: dict[str, tuple[float, float]] = {}
+    for m in monitors:
+        try:
+            seen = [v for r in rows for v in _finite_shares([m], r.get)[0].values()]
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"values: expected numbers or None for {m!r}") from err
+        if not seen:
+            raise ValueError(f"values: no finite value of {m!r} in the reference (is it logged? available: {names})")
+        if not all(0 <= v <= 1 for v in seen):
+            raise ValueError(f"values: {m!r} is a share in [0, 1], got values from {min(seen)} to {max(seen)}")
+        bands[m] = (round(ratio * min(seen), 6), round(1 - ratio * (1 - max(seen)), 6))
+    return bands
 
 
 def raise_swap_probability(trainer: Any, increment: float, max_prob: float = 1.0) -> list[tuple[float, float]]:
@@ -515,4 +616,4 @@ def raise_swap_probability(trainer: Any, increment: float, max_prob: float = 1.0
     return changes
 
 
-__all__ = ["AlarmReplay", "CollapseAlarm", "raise_swap_probability", "replay_alarm"]
+__all__ = ["AlarmReplay", "CollapseAlarm", "raise_swap_probability", "reference_bands", "replay_alarm"]
