@@ -440,7 +440,7 @@ def test_bands_validation_errors():
 
 def test_reference_bands_from_a_logged_run():
     rows = [{"g": 0.28, "b": 0.21}, {"g": 0.24, "b": None}, {"g": 0.21, "b": NAN}, {"g": 0.3, "b": 0.35}]
-    bands = reference_bands(rows)
+    bands = reference_bands(rows, monitors=("g", "b"))
     assert bands == {"g": pytest.approx((0.105, 0.65)), "b": pytest.approx((0.105, 0.675))}
     assert reference_bands(rows, monitors=("g",), ratio=0.25) == {"g": pytest.approx((0.0525, 0.825))}
     # the reference itself never falls out of its own bands: a replay on it is quiet by construction
@@ -454,12 +454,28 @@ def test_reference_bands_errors():
         with pytest.raises(ValueError, match=r"ratio: expected a number in \(0, 1\)"):
             reference_bands({"g": [0.3]}, ratio=ratio)
     with pytest.raises(ValueError, match="no finite value of 'b'"):
-        reference_bands({"g": [0.3, 0.4], "b": [None, NAN]})
+        reference_bands({"g": [0.3, 0.4], "b": [None, NAN]}, monitors=("g", "b"))
     with pytest.raises(ValueError, match="'g' is a share in"):
-        reference_bands({"g": [0.3, 1.7]})
+        reference_bands({"g": [0.3, 1.7]}, monitors=("g",))
     with pytest.raises(ValueError, match="expected numbers or None for 'g'"):
-        reference_bands({"g": ["x"]})
+        reference_bands({"g": ["x"]}, monitors=("g",))
+    with pytest.raises(ValueError, match="no finite value of 'val/probe/grad_share_third'"):
+        reference_bands({"g": [0.3]})  # the default monitors are the alarm's
     with pytest.raises(ValueError, match="values: expected"):
         reference_bands("metrics.csv")
     with pytest.raises(ValueError, match="monitors: expected"):
         reference_bands({"g": [0.3]}, monitors=())
+
+
+def test_reference_bands_from_a_probe_history_drive_the_live_alarm(tmp_path):
+    """Bands read off a two-view run's probe history (at_start left out) are quiet on that run and fire on a
+    policy that ignores the third view."""
+    _, probe, _ = _fit(PooledLinearPolicy(), CollapseAlarm(), tmp_path / "sft", epochs=3)
+    validations = [h for h in probe.history if h["step"] > 0]
+    bands = reference_bands(validations)
+    assert set(bands) == {"val/probe/grad_share_third", "val/probe/blackout_share_third"}
+    assert replay_alarm(validations, [int(h["step"]) for h in validations], patience=1, bands=bands).fired == []
+    alarm = CollapseAlarm(bands=bands, patience=1)
+    _, _, msgs = _fit(PooledLinearPolicy(("wrist",)), alarm, tmp_path / "collapsed", epochs=2)
+    assert [f["direction"] for f in alarm.fired] == ["wrist", "wrist"]
+    assert "healthy [" in msgs[0]

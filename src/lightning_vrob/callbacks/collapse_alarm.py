@@ -12,7 +12,8 @@ it finds them by type (:class:`~lightning_vrob.callbacks.view_swap.ViewSwapCallb
 :meth:`StepSchedule.yielding_to <lightning_vrob.callbacks._schedule.StepSchedule.yielding_to>`, so AT and swap
 stay exclusive; the callbacks save their own windows, so a resumed run continues with the raised probability.
 :func:`replay_alarm` runs the same decision offline over a logged sequence of shares (e.g. a run's ``metrics.csv``)
-and returns what the callback would have recorded (:class:`AlarmReplay`).
+and returns what the callback would have recorded (:class:`AlarmReplay`). :func:`reference_bands` reads per-share
+healthy bands off a reference run known to use both views (the user's own SFT run), for ``CollapseAlarm(bands=...)``.
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ def _peers(trainer: Any, cls: type[_C]) -> list[_C]:
 
 
 _Direction = Literal["wrist", "third"]
+DEFAULT_MONITORS = ("val/probe/grad_share_third", "val/probe/blackout_share_third")
+"""The shares :class:`~lightning_vrob.callbacks.view_reliance.ViewRelianceProbe` logs that the alarm watches."""
 
 
 def _check_decision_args(low: Any, high: Any, patience: Any, require: Any) -> tuple[float, float, int]:
@@ -261,7 +264,7 @@ class CollapseAlarm(NamedCallback):
 
     def __init__(
         self,
-        monitors: Sequence[str] = ("val/probe/grad_share_third", "val/probe/blackout_share_third"),
+        monitors: Sequence[str] = DEFAULT_MONITORS,
         low: float = 0.2,
         high: float = 0.8,
         patience: int = 3,
@@ -542,7 +545,7 @@ def replay_alarm(
 def reference_bands(
     values: Mapping[str, Sequence[Any]] | Sequence[Mapping[str, Any]],
     *,
-    monitors: Sequence[str] | None = None,
+    monitors: Sequence[str] = DEFAULT_MONITORS,
     ratio: float = 0.5,
 ) -> dict[str, tuple[float, float]]:
     """Per-monitor healthy bands read off a reference run that uses both views (e.g. the user's own SFT run).
@@ -554,12 +557,14 @@ def reference_bands(
     band that suited a from-scratch CNN false-alarmed on an ImageNet encoder's healthy runs). The reference must be a
     run known to need both views in the closed loop (its regime ``both_needed``); leave out the probe that
     :class:`~lightning_vrob.callbacks.view_reliance.ViewRelianceProbe` runs before training (``at_start``), which
-    measures untrained weights.
+    measures untrained weights: from the probe's ``history`` (kept in the run's checkpoints), the entries with
+    ``step > 0``.
 
     Args:
-        values: the reference's logged shares per validation, in either form :func:`replay_alarm` takes (e.g. the
-            validation rows of its ``metrics.csv``); None and non-finite values are left out.
-        monitors: the metric names to calibrate (None: every name in ``values``).
+        values: the reference's logged shares per validation, in either form :func:`replay_alarm` takes (e.g. its
+            probe's ``history`` or the validation rows of its ``metrics.csv``, as numbers); None and non-finite
+            values are left out, other keys ignored.
+        monitors: the metric names to calibrate (default: the alarm's).
         ratio: in ``(0, 1)``: how far, as a fraction of the reference's margin to 0 (or 1), a share may go.
 
     Returns:
@@ -570,14 +575,14 @@ def reference_bands(
             ``(0, 1)``, or a monitor has no finite value in ``[0, 1]`` (the message names it).
 
     Example:
-        >>> reference_bands({"val/probe/grad_share_third": [0.28, 0.24, 0.21]})
+        >>> history = [{"step": 0, "val/probe/grad_share_third": 0.41}, {"step": 1000, "val/probe/grad_share_third": 0.28},
+        ...            {"step": 2000, "val/probe/grad_share_third": 0.21}]  # a ViewRelianceProbe's, at_start first
+        >>> reference_bands([h for h in history if h["step"] > 0], monitors=["val/probe/grad_share_third"])
         {'val/probe/grad_share_third': (0.105, 0.64)}
     """
     if not is_real(ratio, 0, 1) or not 0 < ratio < 1:
         raise ValueError(f"ratio: expected a number in (0, 1), got {ratio!r}")
     rows, names = _rows(values)
-    if monitors is None:
-        monitors = names
     _check_monitors(monitors)
     bands: dict[str, tuple[float, float]] = {}
     for m in monitors:
@@ -616,4 +621,11 @@ def raise_swap_probability(trainer: Any, increment: float, max_prob: float = 1.0
     return changes
 
 
-__all__ = ["AlarmReplay", "CollapseAlarm", "raise_swap_probability", "reference_bands", "replay_alarm"]
+__all__ = [
+    "DEFAULT_MONITORS",
+    "AlarmReplay",
+    "CollapseAlarm",
+    "raise_swap_probability",
+    "reference_bands",
+    "replay_alarm",
+]
