@@ -225,7 +225,8 @@ _DERIVED = {
     "FastATCallback": {"schedule_seed", "schedule_offset", "name"},
     "ViewSwapCallback": {"schedule_seed", "schedule_offset", "name"},
     "ViewRelianceProbe": {"dataset", "collate_fn", "every_n_epochs", "name"},
-    "CollapseAlarm": {"low", "high", "name"},  # from probe.alarm_threshold (the band [1 - t, t])
+    # low/high from probe.alarm_threshold (the band [1 - t, t]), bands from probe.alarm_reference's probe history
+    "CollapseAlarm": {"low", "high", "bands", "name"},
     "ClosedLoopEvalCallback": {
         "task_ids", "init_states", "specs", "every_n_epochs", "every_n_steps", "runner", "runner_kwargs",
         "dirpath", "seed", "carry_forward", "name", "substitution_bank",  # the bank: from the training data
@@ -284,6 +285,52 @@ def test_forwarded_config_fields_are_callback_arguments(tmp_path):
     at = FastATConfig(enabled=True, eps=2 / 255, steps=3, norm="linf", guard_every_n_steps=4, seed=9)
     (a,) = build_callbacks(at, ViewSwapConfig(), ProbeConfig(enabled=False), off, TrainConfig(seed=5), tmp_path)[:1]
     assert (a.steps, a.eps_at(10**6)["third"], a.guard_every_n_steps, a.seed, a.schedule.seed) == (3, 2 / 255, 4, 9, 5)
+
+
+def test_alarm_bands_from_a_reference_checkpoint(tmp_path):
+    import torch
+
+    from lightning_vrob.callbacks import CollapseAlarm, ViewRelianceProbe, reference_bands
+    from lightning_vrob.recipe import (
+        DataConfig,
+        FastATConfig,
+        ProbeConfig,
+        RecipeConfig,
+        RolloutConfig,
+        TrainConfig,
+        ViewSwapConfig,
+    )
+    from lightning_vrob.recipe.build import RecipeConfigError, build_callbacks, validate_config
+
+    # a checkpoint's callback states as Lightning saves them: {state_key: callback.state_dict()}
+    probe = ViewRelianceProbe(draws=1, per_draw=4)
+    g, b = "val/probe/grad_share_third", "val/probe/blackout_share_third"
+    probe.history = [{"step": 0.0, g: 0.05, b: 0.9}, {"step": 1000.0, g: 0.3, b: 0.4}, {"step": 2000.0, g: 0.4, b: 0.2}]
+    ckpt = tmp_path / "sft.ckpt"
+    torch.save({"global_step": 2000, "callbacks": {probe.state_key: probe.state_dict()}}, ckpt)
+
+    def alarm(**kw):
+        cbs = build_callbacks(FastATConfig(), ViewSwapConfig(), ProbeConfig(alarm=True, **kw), RolloutConfig(enabled=False),
+                              TrainConfig(), tmp_path)  # fmt: skip
+        (a,) = [c for c in cbs if isinstance(c, CollapseAlarm)]
+        return a
+
+    a = alarm(alarm_reference=str(ckpt))
+    assert a.bands == reference_bands(probe.history[1:]) == {g: (0.15, 0.7), b: (0.1, 0.7)}  # step 0 left out
+    assert alarm(alarm_reference=str(ckpt), alarm_reference_ratio=0.25).bands[g] == pytest.approx((0.075, 0.85))
+    assert alarm().bands == {g: (pytest.approx(0.2), 0.8), b: (pytest.approx(0.2), 0.8)}  # no reference: [1 - t, t]
+    with pytest.raises(RecipeConfigError, match=r"--probe\.alarm_reference: .*nope.ckpt' does not exist"):
+        alarm(alarm_reference=str(tmp_path / "nope.ckpt"))
+    with pytest.raises(RecipeConfigError, match=r"--probe\.alarm_reference_ratio: expected a number in \(0, 1\)"):
+        alarm(alarm_reference=str(ckpt), alarm_reference_ratio=1.0)
+    with pytest.raises(RecipeConfigError, match=r"--probe\.alarm_reference: .*no finite value of 'val/probe/x'"):
+        alarm(alarm_reference=str(ckpt), alarm_monitors=["val/probe/x"])
+    torch.save({"callbacks": {}}, tmp_path / "bare.ckpt")
+    with pytest.raises(RecipeConfigError, match=r"--probe\.alarm_reference: expected one ViewRelianceProbe state"):
+        alarm(alarm_reference=str(tmp_path / "bare.ckpt"))
+    off = RecipeConfig(data=DataConfig(source="synthetic"), probe=ProbeConfig(alarm_reference=str(ckpt)))
+    with pytest.raises(RecipeConfigError, match=r"--probe\.alarm_reference: sets the alarm's bands: enable"):
+        validate_config(off)
 
 
 @pytest.mark.slow

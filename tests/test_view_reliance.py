@@ -19,7 +19,7 @@ from torch.utils.data import DataLoader, Dataset
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _toy import NoProtocolModule, PooledLinearPolicy, PooledViewData, ToyDataset, ToyPolicy  # noqa: E402
-from lightning_vrob.callbacks.view_reliance import PROBE_METRICS, ViewRelianceProbe  # noqa: E402
+from lightning_vrob.callbacks.view_reliance import PROBE_METRICS, ViewRelianceProbe, probe_history  # noqa: E402
 from lightning_vrob.metrics import paired_stats  # noqa: E402
 
 EPS = 2 / 255
@@ -373,6 +373,7 @@ def test_at_start_probes_initial_weights_at_step_0(tmp_path):
     assert [h["step"] for h in off.history] == [4.0]
     ckpt = tmp_path / "e1.ckpt"
     trainer.save_checkpoint(ckpt)
+    assert probe_history(ckpt) == probe.history  # read back without a trainer (e.g. for the alarm's bands)
     again = ViewRelianceProbe(data, draws=1, per_draw=16, batch_size=16, at_start=True)
     _quiet_trainer(tmp_path, [again], max_epochs=2, limit_val_batches=1).fit(
         PooledLinearPolicy(), DataLoader(data, batch_size=8), DataLoader(data, batch_size=16), ckpt_path=str(ckpt)
@@ -527,3 +528,17 @@ def test_probe_cost_against_validation_epoch():
     assert 0 < secs < total
     assert math.isfinite(frac) and frac > secs / total  # relative to the loop's batches only, not the whole run
     assert probe.history[-1]["val/probe/seconds"] == pytest.approx(secs)
+
+
+def test_probe_history_needs_one_probe_in_the_checkpoint(tmp_path):
+    data = PooledViewData()
+    with pytest.raises(FileNotFoundError, match="checkpoint: .*missing.ckpt' does not exist"):
+        probe_history(tmp_path / "missing.ckpt")
+    loaders = DataLoader(data, batch_size=8), DataLoader(data, batch_size=16)
+    for name, probes in (("none", []), ("two", [ViewRelianceProbe(data, draws=1, per_draw=4, name=n) for n in "ab"])):
+        trainer = _quiet_trainer(tmp_path, probes, max_epochs=1, limit_train_batches=1, limit_val_batches=1)
+        trainer.fit(PooledLinearPolicy(), *loaders)
+        trainer.save_checkpoint(tmp_path / f"{name}.ckpt")
+        found = "none" if not probes else "2: "
+        with pytest.raises(ValueError, match=f"expected one ViewRelianceProbe state in .*, found {found}"):
+            probe_history(tmp_path / f"{name}.ckpt")

@@ -29,6 +29,7 @@ import inspect
 import time
 from collections.abc import Callable, Mapping, Sequence
 from contextlib import nullcontext
+from pathlib import Path
 from typing import Any, Literal
 
 import lightning as L
@@ -625,4 +626,35 @@ class ViewRelianceProbe(NamedCallback):
                 self._built = None
 
 
-__all__ = ["PROBE_METRICS", "ViewRelianceProbe"]
+def probe_history(checkpoint: str | Path) -> list[dict[str, float]]:
+    """The :attr:`ViewRelianceProbe.history` a Lightning checkpoint saved, e.g. to read alarm bands off an SFT run.
+
+    The probe keeps its history in the checkpoint's ``callbacks`` entry (under its ``state_key``); the file is read
+    with ``torch.load(weights_only=True)``, which runs no pickled code. Entries are in the order measured, the
+    ``at_start`` probe (step 0) first when there was one.
+
+    Args:
+        checkpoint: a ``.ckpt`` saved by a Trainer that had exactly one ``ViewRelianceProbe``.
+
+    Returns:
+        One ``{"step", "epoch", "val/probe/..."}`` mapping per probe measurement.
+
+    Raises:
+        FileNotFoundError: ``checkpoint`` does not exist.
+        ValueError: it holds no probe state, or several probes' (the message names the keys found).
+    """
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint: {str(path)!r} does not exist")
+    saved = torch.load(path, map_location="cpu", weights_only=True).get("callbacks") or {}
+    probes = [k for k, v in saved.items() if str(k).startswith("ViewRelianceProbe") and "history" in v]
+    if len(probes) != 1:
+        found = "none" if not probes else f"{len(probes)}: {probes}"
+        raise ValueError(
+            f"checkpoint: expected one ViewRelianceProbe state in {str(path)!r}, found {found} (callback states: "
+            f"{sorted(map(str, saved))})"
+        )
+    return [dict(h) for h in saved[probes[0]]["history"]]
+
+
+__all__ = ["PROBE_METRICS", "ViewRelianceProbe", "probe_history"]

@@ -205,6 +205,8 @@ def validate_config(config: RecipeConfig, *, dry_run: bool = False) -> list[str]
     probe = config.probe
     if probe.alarm_action == "swap" and probe.alarm and not config.swap.enabled:
         raise _fail("probe.alarm_action", "'swap' raises the View Swap probability: enable --swap.enabled true")
+    if probe.alarm_reference is not None and not probe.alarm:
+        raise _fail("probe.alarm_reference", "sets the alarm's bands: enable --probe.alarm true")
     if config.rollout.enabled:
         _check_rollout(config.rollout, config.model.chunk_len)
     return warnings
@@ -375,6 +377,28 @@ def _options_of(group: str, config: Any, field_of: Callable[[str], str | None] |
         raise _fail(group, msg) from None
 
 
+def alarm_bands(probe: ProbeConfig) -> dict[str, tuple[float, float]] | None:
+    """The alarm's per-share bands read off ``probe.alarm_reference``'s probe history (None: no reference).
+
+    The reference's ``at_start`` probe (step 0, untrained weights) is left out.
+
+    Raises:
+        RecipeConfigError: the checkpoint is missing, has no single probe history, or lacks a monitored share.
+    """
+    if probe.alarm_reference is None:
+        return None
+    from lightning_vrob.callbacks.collapse_alarm import reference_bands
+    from lightning_vrob.callbacks.view_reliance import probe_history
+
+    try:
+        history = probe_history(resolve_path(probe.alarm_reference))
+        validations = [h for h in history if h.get("step", 0) > 0]
+        return reference_bands(validations, monitors=probe.alarm_monitors, ratio=probe.alarm_reference_ratio)
+    except (FileNotFoundError, ValueError) as err:
+        field = "alarm_reference_ratio" if str(err).startswith("ratio:") else "alarm_reference"
+        raise _fail(f"probe.{field}", str(err).partition(": ")[2] or str(err)) from None
+
+
 def build_callbacks(
     at: FastATConfig,
     swap: ViewSwapConfig,
@@ -428,10 +452,12 @@ def build_callbacks(
         if probe.alarm:
             from lightning_vrob.callbacks import CollapseAlarm
 
+            bands = alarm_bands(probe)
             with _options_of("probe", probe, lambda a: "alarm_threshold" if a in ("low", "high") else "alarm_" + a):
                 cbs.append(
                     CollapseAlarm(
                         monitors=tuple(probe.alarm_monitors),
+                        bands=bands,
                         low=1.0 - probe.alarm_threshold,
                         high=probe.alarm_threshold,
                         patience=probe.alarm_patience,

@@ -268,6 +268,10 @@ class ProbeConfig:
         alarm: add a CollapseAlarm on the probe's gradient share and black-out loss share.
         alarm_monitors: metrics the alarm watches (shares of the third view in [0, 1]).
         alarm_threshold: alarm when one view's share exceeds this (the band is [1 - t, t]).
+        alarm_reference: a checkpoint of a run known to need both views (e.g. the SFT run that ``train.init_from``
+            continues): each share's band is read off its probe history instead (``reference_bands``; the
+            threshold is then unused). null: the fixed band.
+        alarm_reference_ratio: how far a share may fall towards 0 (or 1), as a fraction of the reference's margin.
         alarm_patience: for this many consecutive validations.
         alarm_require: ``any`` monitor out of band, or ``all`` of them.
         alarm_action: ``warn``, ``stop`` training, or ``swap`` (raise the View Swap probability).
@@ -292,6 +296,8 @@ class ProbeConfig:
         default_factory=lambda: ["val/probe/grad_share_third", "val/probe/blackout_share_third"]
     )
     alarm_threshold: float = 0.8
+    alarm_reference: str | None = None
+    alarm_reference_ratio: float = 0.5
     alarm_patience: int = 3
     alarm_require: Literal["any", "all"] = "any"
     alarm_action: Literal["warn", "stop", "swap"] = "warn"
