@@ -218,7 +218,7 @@ class CollapseAlarm(NamedCallback):
 
     The band can also be set per monitor (``bands``), e.g. read off the user's own SFT run with
     :func:`reference_bands`: the closed-loop study found that a healthy run's shares depend on the encoder (a
-    from-scratch CNN's SFT sat at 0.33-0.66, an ImageNet MobileNetV2's at 0.14-0.29), so no one fixed band suits both
+    from-scratch CNN's SFT sat at 0.32-0.66, an ImageNet MobileNetV2's at 0.14-0.28), so no one fixed band suits both
     (``docs/results.md``, section 11).
 
     Why these defaults: the paper's gradient analysis (Appendix C) finds a third-view share of 0.435 while
@@ -232,8 +232,6 @@ class CollapseAlarm(NamedCallback):
         low: lower edge of the healthy band (share below: wrist-dominant).
         high: upper edge of the healthy band (share above: third-dominant).
         patience: consecutive collapsed validations before firing (the paper's "M").
-        bands: per-monitor healthy bands ``{monitor: (low, high)}`` (e.g. from :func:`reference_bands`); a
-            monitor without one uses ``low`` and ``high``.
         require: ``"any"`` or ``"all"`` monitored shares out of band.
         action: ``"warn"`` (only warn), ``"stop"`` (warn, then ``trainer.should_stop = True``, decided
             jointly over ranks) or ``"swap"`` (warn, then raise the probability of the trainer's
@@ -244,6 +242,8 @@ class CollapseAlarm(NamedCallback):
         name: tells several alarms in one Trainer apart: the streak is logged as ``val/alarm/<name>/consecutive``
             (None: ``val/alarm/consecutive``) and the state is saved under its own key. To watch a named probe,
             give its metric names as ``monitors`` (e.g. ``"val/probe/<name>/grad_share_third"``).
+        bands: per-monitor healthy bands ``{monitor: (low, high)}`` (e.g. from :func:`reference_bands`); a
+            monitor without one uses ``low`` and ``high``.
 
     Raises:
         ValueError: an argument is out of range (the message names it and its value); at ``setup`` with
@@ -270,11 +270,10 @@ class CollapseAlarm(NamedCallback):
         patience: int = 3,
         require: Literal["any", "all"] = "any",
         action: Literal["warn", "stop", "swap"] = "warn",
-        *,
-        bands: Mapping[str, tuple[float, float]] | None = None,
         swap_increment: float = 0.25,
         max_swap_prob: float = 0.5,
         name: str | None = None,
+        bands: Mapping[str, tuple[float, float]] | None = None,
     ) -> None:
         super().__init__(name)
         _check_monitors(monitors)
