@@ -132,6 +132,25 @@ def _line_run(policy, specs, **kw):
     return run_episodes(policy, specs, worker_init=register_line_suite, **kw)
 
 
+class _SlowLinePolicy(LinePolicy):
+    """Moves 0.2 per step and takes 0.5 s per call: a task-2 episode (x >= 5) needs 25 steps, 4 calls of 8 actions,
+    so a second worker that starts up to ~1.5 s after the first still meets it at a policy call."""
+
+    def predict_action_chunk(self, views, instruction, proprio=None):
+        time.sleep(0.5)
+        out = super().predict_action_chunk(views, instruction, proprio)
+        out[:, :, 0] = 0.2
+        return out
+
+
+def test_inf_batch_wait_batches_workers_that_step_together(tmp_path):
+    policy, stats = _SlowLinePolicy(), RolloutStats()
+    results = _line_run(policy, _line_specs(tasks=(2,), inits=(0, 1)), stats=stats, batch_wait_s=float("inf"))
+    assert [(r.success, r.steps) for r in results] == [(True, 25), (True, 25)]
+    assert max(len(b) for b in policy.batches) == 2  # both workers' rows in one call
+    assert stats.policy_rows == 8 > stats.policy_calls  # 4 calls per episode, fewer than 8 calls in all
+
+
 def test_policy_nan_fails_only_that_row_and_exception_only_that_call(tmp_path):
     specs = _line_specs()
     policy = LinePolicy(bad_call=2)
@@ -264,7 +283,11 @@ def test_replay_reproduces_expert_and_resume(expert, tmp_path):
         assert r.error == "" and r.success, r
         assert r.steps == ep.steps  # same actions, same physics: success at exactly the same step
         assert r.instruction.startswith("pick the ")
-    assert stats.policy_rows > stats.policy_calls  # rows of both workers were batched into one call
+    # batch_wait_s=inf batches the workers that are stepping, not one still resetting: whether the two workers'
+    # steps overlap here depends on how long the other's env build takes (under load it can outlast a whole
+    # episode), so batching itself is checked deterministically on the line suite
+    # (test_inf_batch_wait_batches_workers_that_step_together)
+    assert stats.policy_rows >= stats.policy_calls > 0
     assert stats.restarts == 0
     lines = path.read_text().splitlines()
     assert len(lines) == 3 and all(json.loads(x)["success"] for x in lines)
