@@ -360,6 +360,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     totals = {n: {**{c: 0 for c in CLASSES}, "leads": []} for n in sets}
     curves: dict[str, dict[str, Any]] = {}
+    bands_of: dict[str, dict[str, tuple[float, float]]] = {}
     for run in runs:
         curve = curves[run] = probe_curve(args.study / run)
         points = closed_loop(args.study / run, families)
@@ -373,8 +374,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         }
         ref = reference_of(args.study, run)  # an SFT run is its own reference (in-sample)
         entry["reference"] = ref
-        ref_values = probe_curve(args.study / ref)["values"]
-        entry["reference_bands"] = reference_bands(ref_values, monitors=MONITORS, ratio=REFERENCE_RATIO)
+        if ref not in bands_of:  # one reading per SFT run, shared by every run of its seed
+            ref_values = probe_curve(args.study / ref)["values"]
+            bands_of[ref] = reference_bands(ref_values, monitors=MONITORS, ratio=REFERENCE_RATIO)
+        entry["reference_bands"] = bands_of[ref]
         if run in CONTROLS and curve["log_first_step"] > 0:
             entry["note"] = (
                 f"training log starts at step {curve['log_first_step']} (a resumed run): validations before "
