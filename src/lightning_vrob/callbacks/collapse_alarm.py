@@ -98,6 +98,15 @@ def _check_bands(bands: Any, monitors: Sequence[str]) -> dict[str, _Band]:
     return out
 
 
+def _monitor_bands(
+    bands: Any, monitors: Sequence[str], low: float, high: float
+) -> tuple[dict[str, _Band], dict[str, _Band]]:
+    """The given per-monitor bands (checked; empty for None) and every monitor's band, ``(low, high)`` where none
+    was given: what :class:`CollapseAlarm` and :func:`replay_alarm` decide with."""
+    given = _check_bands(bands, monitors) if bands is not None else {}
+    return given, {m: given.get(m, (low, high)) for m in monitors}
+
+
 def _check_monitors(monitors: Any) -> None:
     """Check that ``monitors`` is a non-empty sequence of metric names.
 
@@ -286,8 +295,7 @@ class CollapseAlarm(NamedCallback):
         if action == "swap" and swap_increment <= 0:
             raise ValueError(f"swap_increment: expected > 0 with action='swap', got {swap_increment!r}")
         self._monitors = tuple(monitors)
-        self._given_bands = _check_bands(bands, self._monitors) if bands is not None else {}
-        self._bands = {m: self._given_bands.get(m, (self._low, self._high)) for m in self._monitors}
+        self._given_bands, self._bands = _monitor_bands(bands, self._monitors, self._low, self._high)
         self._require = require
         self._action = action
         self._swap_increment = float(swap_increment)
@@ -517,8 +525,7 @@ def replay_alarm(
     if monitors is None:
         monitors = names
     _check_monitors(monitors)
-    given = _check_bands(bands, monitors) if bands is not None else {}
-    per_monitor = {m: given.get(m, (low, high)) for m in monitors}
+    _, per_monitor = _monitor_bands(bands, monitors, low, high)
     count = 0
     direction: _Direction | None = None
     history: list[dict[str, Any]] = []
